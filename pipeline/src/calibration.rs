@@ -1,0 +1,137 @@
+//! The calibration file: what the calibration pipeline writes and every truck pipeline reads.
+//! Matrices are named by direction (frames.md): `world_from_rotation` maps R to W
+//! (`p_W = world_from_rotation * p_R`), `rotation_from_world` is its inverse. Metres.
+
+use std::path::Path;
+
+use nalgebra::{Matrix4, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::atomic::write_bytes_atomic;
+use crate::error::StageError;
+
+/// A 4x4 matrix as four rows, the way it reads in YAML.
+pub type Rows4 = [[f64; 4]; 4];
+
+pub fn to_rows(m: &Matrix4<f64>) -> Rows4 {
+    let mut r = [[0.0; 4]; 4];
+    for (i, row) in r.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = m[(i, j)];
+        }
+    }
+    r
+}
+
+pub fn from_rows(r: &Rows4) -> Matrix4<f64> {
+    Matrix4::from_fn(|i, j| r[i][j])
+}
+
+/// Calibration result. `diagnostics` holds the calibration stage's report (planes, special
+/// points, uncertainties); consumers only need the matrices and the range offset.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// Format version of this file.
+    #[serde(default = "one")]
+    pub version: u32,
+    /// p_W = world_from_rotation * p_R (metres).
+    pub world_from_rotation: Rows4,
+    /// p_R = rotation_from_world * p_W (metres); the paper's printed T is this matrix.
+    pub rotation_from_world: Rows4,
+    /// Systematic range error of the scanner, metres: measured range = true range + offset.
+    /// The deskew stage subtracts it from every range.
+    #[serde(default)]
+    pub range_offset_m: f64,
+    /// 1-sigma of `range_offset_m`, metres (0 when it was not estimated).
+    #[serde(default)]
+    pub range_offset_sigma_m: f64,
+    /// Free-form report of the calibration (see the calibrate_321 stage docs).
+    #[serde(default)]
+    pub diagnostics: serde_json::Value,
+}
+
+fn one() -> u32 {
+    1
+}
+
+impl Calibration {
+    /// A calibration from `world_from_rotation` alone (inverse computed, no range offset).
+    pub fn from_world_from_rotation(m: Matrix4<f64>) -> Self {
+        let inv = m.try_inverse().unwrap_or_else(Matrix4::identity);
+        Calibration {
+            version: 1,
+            world_from_rotation: to_rows(&m),
+            rotation_from_world: to_rows(&inv),
+            range_offset_m: 0.0,
+            range_offset_sigma_m: 0.0,
+            diagnostics: serde_json::Value::Null,
+        }
+    }
+
+    pub fn world_from_rotation(&self) -> Matrix4<f64> {
+        from_rows(&self.world_from_rotation)
+    }
+
+    pub fn rotation_from_world(&self) -> Matrix4<f64> {
+        from_rows(&self.rotation_from_world)
+    }
+
+    /// The origin o2 of W written in R.
+    pub fn origin_in_rotation(&self) -> Vector3<f64> {
+        self.rotation_from_world().fixed_view::<3, 1>(0, 3).into_owned()
+    }
+
+    /// Reads a calibration file (YAML or JSON), checks that both matrices are rigid motions
+    /// and inverse to each other.
+    pub fn load(path: &Path) -> Result<Self, StageError> {
+        let text = std::fs::read_to_string(path).map_err(|e| StageError::file(path, format!("cannot read calibration: {e}")))?;
+        let cal: Calibration = serde_yaml_ng::from_str(&text).map_err(|e| StageError::file(path, format!("not a calibration file: {e}")))?;
+        cal.check().map_err(|m| StageError::file(path, m))?;
+        Ok(cal)
+    }
+
+    /// Checks the matrices (rigid, mutually inverse) and the offset (finite).
+    pub fn check(&self) -> Result<(), String> {
+        let w = self.world_from_rotation();
+        crate::geom::check_rigid(&w, 1e-6).map_err(|e| format!("world_from_rotation: {e}"))?;
+        let r = self.rotation_from_world();
+        crate::geom::check_rigid(&r, 1e-6).map_err(|e| format!("rotation_from_world: {e}"))?;
+        let err = (w * r - Matrix4::identity()).abs().max();
+        if err > 1e-6 {
+            return Err(format!("world_from_rotation and rotation_from_world are not inverse (max error {err:.2e})"));
+        }
+        if !self.range_offset_m.is_finite() || self.range_offset_m.abs() > 1.0 {
+            return Err(format!("range_offset_m = {} is not a plausible range offset (|b| <= 1 m)", self.range_offset_m));
+        }
+        Ok(())
+    }
+
+    /// Writes the calibration as YAML, atomically.
+    pub fn save(&self, path: &Path) -> Result<(), StageError> {
+        let text = serde_yaml_ng::to_string(self).map_err(|e| StageError::file(path, e))?;
+        let text = format!("# bedscan calibration: p_W = world_from_rotation * p_R, metres\n{text}");
+        write_bytes_atomic(path, text.as_bytes())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_refuses_non_rigid() {
+        let m = Matrix4::new_rotation(Vector3::new(0.0, 0.0, 0.3)) * Matrix4::new_translation(&Vector3::new(1.0, 2.0, 3.0));
+        let cal = Calibration::from_world_from_rotation(m);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("cal.yaml");
+        cal.save(&p).unwrap();
+        let back = Calibration::load(&p).unwrap();
+        assert!((back.world_from_rotation() - m).abs().max() < 1e-12);
+        let mut bad = cal.clone();
+        bad.world_from_rotation[0][0] = 2.0;
+        bad.save(&p).unwrap();
+        let e = Calibration::load(&p).unwrap_err().to_string();
+        assert!(e.contains("world_from_rotation"), "{e}");
+    }
+}

@@ -1,0 +1,253 @@
+//! The columnar point cloud that flows between stages.
+//!
+//! **Storage precision.** Coordinates and per-beam angles are stored as `f32`: at 50 m from
+//! the origin an `f32` step is 3.8 µm, far below the scanner's 12 mm noise and the LAS scale of
+//! 0.1 mm, and it halves the memory traffic of the kd-tree and RANSAC inner loops, which are
+//! bandwidth bound. Beam time is `f64` seconds (microsecond stamps over hours need more than
+//! 24 bits). Everything derived from many points (plane fits, corners, transforms) is computed
+//! in `f64` by the code that consumes the columns.
+//!
+//! **Sharing.** Every column is an `Arc<[T]>`. A stage that changes one attribute (labels,
+//! coordinates) clones the other `Arc`s, which costs nothing; a filter gathers only the
+//! columns the cloud actually has.
+
+use std::sync::Arc;
+
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// One attribute for every point.
+pub type Column<T> = Arc<[T]>;
+
+/// The coordinate frame the points are in (see `shared/spec/frames.md`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub enum Frame {
+    /// L: the LiDAR's own frame (scan plane y0-z0).
+    Lidar,
+    /// R: the rotation centre frame (z along the platform axis).
+    Rotation,
+    /// W: the loading (world) frame built by the calibration.
+    World,
+    /// Anything else (a LAS file read back without a frame tag, a test cloud).
+    Unknown,
+}
+
+impl Frame {
+    /// The one-letter name used in frames.md and in reports.
+    pub fn letter(self) -> &'static str {
+        match self {
+            Frame::Lidar => "L",
+            Frame::Rotation => "R",
+            Frame::World => "W",
+            Frame::Unknown => "?",
+        }
+    }
+}
+
+/// A structure-of-arrays point cloud. `x`, `y`, `z` always exist; every other attribute is
+/// optional because not every source has it (a LAS file from elsewhere has no alpha).
+#[derive(Clone, Debug)]
+pub struct PointCloud {
+    pub frame: Frame,
+    /// Metres, in `frame`.
+    pub x: Column<f32>,
+    pub y: Column<f32>,
+    pub z: Column<f32>,
+    /// Remission (RSSI) as the scanner reports it, 0 when the telegram has no RSSI channel.
+    pub intensity: Option<Column<u16>>,
+    /// Beam time, seconds on the unwrapped device time line (frames.md "Beam time").
+    pub time_s: Option<Column<f64>>,
+    /// Platform angle alpha of this beam, degrees.
+    pub alpha_deg: Option<Column<f32>>,
+    /// SICK beam angle theta (degrees; 90 = straight ahead).
+    pub beam_angle_deg: Option<Column<f32>>,
+    /// Measured range, metres (after scale factor and offset, before any range-offset
+    /// correction unless the deskew stage says otherwise in its summary).
+    pub range_m: Option<Column<f32>>,
+    /// Index of the scan telegram the beam came from (0-based, after duplicate removal).
+    pub scan_index: Option<Column<u32>>,
+    /// Index of the beam inside its telegram's channel.
+    pub beam_index: Option<Column<u16>>,
+    /// Classification (see [`crate::labels`]).
+    pub label: Option<Column<u8>>,
+    /// Plane a point was assigned to by `ransac_planes`: 0 none, k the k-th plane (1-based).
+    pub plane_id: Option<Column<u16>>,
+}
+
+impl PointCloud {
+    /// A cloud with coordinates only.
+    pub fn from_xyz(frame: Frame, x: Vec<f32>, y: Vec<f32>, z: Vec<f32>) -> Self {
+        assert!(x.len() == y.len() && y.len() == z.len(), "x, y, z lengths differ");
+        PointCloud {
+            frame,
+            x: x.into(),
+            y: y.into(),
+            z: z.into(),
+            intensity: None,
+            time_s: None,
+            alpha_deg: None,
+            beam_angle_deg: None,
+            range_m: None,
+            scan_index: None,
+            beam_index: None,
+            label: None,
+            plane_id: None,
+        }
+    }
+
+    /// A cloud from f64 points (tests, simulators).
+    pub fn from_points(frame: Frame, points: &[Vector3<f64>]) -> Self {
+        Self::from_xyz(
+            frame,
+            points.iter().map(|p| p.x as f32).collect(),
+            points.iter().map(|p| p.y as f32).collect(),
+            points.iter().map(|p| p.z as f32).collect(),
+        )
+    }
+
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    /// Point `i` in f64.
+    #[inline]
+    pub fn point(&self, i: usize) -> Vector3<f64> {
+        Vector3::new(self.x[i] as f64, self.y[i] as f64, self.z[i] as f64)
+    }
+
+    /// Checks that every present column has one value per point.
+    pub fn check_lengths(&self) -> Result<(), String> {
+        let n = self.len();
+        let lens = [
+            ("y", Some(self.y.len())),
+            ("z", Some(self.z.len())),
+            ("intensity", self.intensity.as_ref().map(|c| c.len())),
+            ("time_s", self.time_s.as_ref().map(|c| c.len())),
+            ("alpha_deg", self.alpha_deg.as_ref().map(|c| c.len())),
+            ("beam_angle_deg", self.beam_angle_deg.as_ref().map(|c| c.len())),
+            ("range_m", self.range_m.as_ref().map(|c| c.len())),
+            ("scan_index", self.scan_index.as_ref().map(|c| c.len())),
+            ("beam_index", self.beam_index.as_ref().map(|c| c.len())),
+            ("label", self.label.as_ref().map(|c| c.len())),
+            ("plane_id", self.plane_id.as_ref().map(|c| c.len())),
+        ];
+        for (name, len) in lens {
+            if let Some(len) = len {
+                if len != n {
+                    return Err(format!("column {name} has {len} values for {n} points"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The labels, or a column of [`crate::labels::NEVER_CLASSIFIED`] when there are none.
+    pub fn labels_or_default(&self) -> Column<u8> {
+        match &self.label {
+            Some(l) => l.clone(),
+            None => vec![crate::labels::NEVER_CLASSIFIED; self.len()].into(),
+        }
+    }
+
+    /// The same cloud with new labels; every other column is shared.
+    pub fn with_labels(&self, label: Vec<u8>) -> Self {
+        assert_eq!(label.len(), self.len(), "one label per point");
+        PointCloud { label: Some(label.into()), ..self.clone() }
+    }
+
+    /// The same cloud with new plane ids; every other column is shared.
+    pub fn with_plane_ids(&self, plane_id: Vec<u16>) -> Self {
+        assert_eq!(plane_id.len(), self.len(), "one plane id per point");
+        PointCloud { plane_id: Some(plane_id.into()), ..self.clone() }
+    }
+
+    /// The same attributes with new coordinates in another frame.
+    pub fn with_xyz(&self, frame: Frame, x: Vec<f32>, y: Vec<f32>, z: Vec<f32>) -> Self {
+        assert!(x.len() == self.len() && y.len() == self.len() && z.len() == self.len());
+        PointCloud { frame, x: x.into(), y: y.into(), z: z.into(), ..self.clone() }
+    }
+
+    /// The points whose `keep` flag is set, in order. Only present columns are gathered.
+    pub fn filter(&self, keep: &[bool]) -> Self {
+        assert_eq!(keep.len(), self.len(), "one flag per point");
+        let idx: Vec<u32> =
+            keep.iter().enumerate().filter(|(_, k)| **k).map(|(i, _)| i as u32).collect();
+        self.select(&idx)
+    }
+
+    /// The points at `indices` (in that order). Columns are gathered in parallel.
+    pub fn select(&self, indices: &[u32]) -> Self {
+        fn gather<T: Copy + Send + Sync>(c: &Column<T>, idx: &[u32]) -> Column<T> {
+            idx.par_iter().map(|&i| c[i as usize]).collect::<Vec<T>>().into()
+        }
+        fn gather_opt<T: Copy + Send + Sync>(c: &Option<Column<T>>, idx: &[u32]) -> Option<Column<T>> {
+            c.as_ref().map(|c| gather(c, idx))
+        }
+        PointCloud {
+            frame: self.frame,
+            x: gather(&self.x, indices),
+            y: gather(&self.y, indices),
+            z: gather(&self.z, indices),
+            intensity: gather_opt(&self.intensity, indices),
+            time_s: gather_opt(&self.time_s, indices),
+            alpha_deg: gather_opt(&self.alpha_deg, indices),
+            beam_angle_deg: gather_opt(&self.beam_angle_deg, indices),
+            range_m: gather_opt(&self.range_m, indices),
+            scan_index: gather_opt(&self.scan_index, indices),
+            beam_index: gather_opt(&self.beam_index, indices),
+            label: gather_opt(&self.label, indices),
+            plane_id: gather_opt(&self.plane_id, indices),
+        }
+    }
+
+    /// Axis-aligned bounds (min, max) in f64, `None` for an empty cloud.
+    pub fn bounds(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        if self.is_empty() {
+            return None;
+        }
+        let mm = |c: &[f32]| {
+            c.par_iter()
+                .fold(|| (f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+                .reduce(|| (f32::INFINITY, f32::NEG_INFINITY), |a, b| (a.0.min(b.0), a.1.max(b.1)))
+        };
+        let (x, y, z) = (mm(&self.x), mm(&self.y), mm(&self.z));
+        Some((
+            Vector3::new(x.0 as f64, y.0 as f64, z.0 as f64),
+            Vector3::new(x.1 as f64, y.1 as f64, z.1 as f64),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn filter_keeps_order_and_shares_nothing_it_does_not_have() {
+        let mut c = PointCloud::from_xyz(
+            Frame::World,
+            vec![0.0, 1.0, 2.0, 3.0],
+            vec![0.0; 4],
+            vec![0.0; 4],
+        );
+        c.intensity = Some(vec![10, 11, 12, 13].into());
+        let f = c.filter(&[false, true, false, true]);
+        assert_eq!(&*f.x, &[1.0, 3.0]);
+        assert_eq!(f.intensity.as_deref(), Some(&[11u16, 13][..]));
+        assert!(f.time_s.is_none());
+        assert!(f.check_lengths().is_ok());
+    }
+
+    #[test]
+    fn with_labels_shares_coordinates() {
+        let c = PointCloud::from_xyz(Frame::World, vec![1.0; 3], vec![2.0; 3], vec![3.0; 3]);
+        let l = c.with_labels(vec![2, 2, 7]);
+        assert!(Arc::ptr_eq(&c.x, &l.x));
+        assert_eq!(l.label.as_deref(), Some(&[2u8, 2, 7][..]));
+    }
+}

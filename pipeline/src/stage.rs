@@ -1,0 +1,71 @@
+//! The one interface every stage implements (built-in or plugin host).
+//!
+//! A stage is a config struct (its YAML options, `deny_unknown_fields`, doc comments that are
+//! also the user docs in `bedscan stages`), a constructor that validates the options, a port
+//! declaration, and `run`. Stages are pure: they read their inputs and return an [`Output`];
+//! the engine handles `inputs:`, `dump:`, timing, progress and the report.
+
+use schemars::JsonSchema;
+use serde::de::DeserializeOwned;
+
+use crate::data::{Input, Output, Ports};
+use crate::error::StageError;
+
+/// Context when a stage is built from its options (by `run` and by `validate`).
+#[derive(Clone, Debug, Default)]
+pub struct BuildContext {
+    /// The stage's id in the pipeline file.
+    pub stage_id: String,
+    /// True under `bedscan validate`: check everything, open nothing that costs (a plugin is
+    /// still loaded and its `create` dry-run).
+    pub validate_only: bool,
+}
+
+/// Context while a stage runs.
+#[derive(Clone, Debug, Default)]
+pub struct RunContext {
+    pub stage_id: String,
+    pub progress: Progress,
+}
+
+/// Progress reporting for long stages. A no-op unless the engine attached a bar (stderr is a
+/// terminal), so stages can call it unconditionally.
+#[derive(Clone, Debug, Default)]
+pub struct Progress(pub Option<indicatif::ProgressBar>);
+
+impl Progress {
+    pub fn none() -> Self {
+        Progress(None)
+    }
+    pub fn set_length(&self, len: u64) {
+        if let Some(b) = &self.0 {
+            b.set_length(len);
+        }
+    }
+    pub fn inc(&self, delta: u64) {
+        if let Some(b) = &self.0 {
+            b.inc(delta);
+        }
+    }
+}
+
+/// A pipeline stage. Register it once in `bedscan_stages::register_builtin`.
+pub trait Stage: Send + Sync + Sized + 'static {
+    /// The stage's options as written in YAML. Use `#[serde(deny_unknown_fields)]` and doc
+    /// comments on every field: they are the documentation `bedscan stages` prints.
+    type Config: DeserializeOwned + JsonSchema;
+    /// The `type:` of the stage in pipeline files.
+    const TYPE: &'static str;
+    /// One line for `bedscan stages`.
+    const SUMMARY: &'static str;
+
+    /// Validates the options and builds the stage. Name the option in errors
+    /// ([`StageError::param`]).
+    fn new(config: Self::Config, ctx: &BuildContext) -> Result<Self, StageError>;
+
+    /// What the stage consumes and produces (may depend on its options).
+    fn ports(&self) -> Ports;
+
+    /// Runs the stage on its inputs.
+    fn run(&self, input: &Input, ctx: &RunContext) -> Result<Output, StageError>;
+}

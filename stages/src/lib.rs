@@ -1,0 +1,17 @@
+//! bedscan's built-in stages, one file per stage. To add a stage: write `src/<name>.rs` with
+//! its config struct, docs, `Stage` impl and tests, then add one line to
+//! [`register_builtin`].
+
+use bedscan_pipeline::Registry;
+
+/// Registers every built-in stage (one line each, sorted by type name).
+pub fn register_builtin(registry: &mut Registry) {
+    let _ = registry;
+}
+
+/// A registry with every built-in stage.
+pub fn builtin_registry() -> Registry {
+    let mut registry = Registry::new();
+    register_builtin(&mut registry);
+    registry
+}
