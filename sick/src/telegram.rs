@@ -108,3 +108,86 @@ pub struct ScanData {
     pub time: Option<TimeBlock>,
     pub event: Option<EventBlock>,
 }
+
+impl Channel {
+    /// SICK angle of value `i` in degrees: `start + i * step` (frames.md "Beam direction").
+    #[inline]
+    pub fn angle_deg(&self, i: usize) -> f64 {
+        (self.start_angle as f64 + i as f64 * self.angle_step as f64) * 1e-4
+    }
+
+    /// Range of value `i` in metres for a `DIST` channel: `(raw * scale + offset) / 1000`.
+    #[inline]
+    pub fn range_m(&self, i: usize) -> f64 {
+        (self.data[i] as f64 * self.scale_factor as f64 + self.scale_offset as f64) * 1e-3
+    }
+
+    /// True when two channels describe the same beams (same start, step and count), so
+    /// their values can be paired by index (spec §5.3: not always the case).
+    pub fn same_geometry(&self, other: &Channel) -> bool {
+        self.start_angle == other.start_angle
+            && self.angle_step == other.angle_step
+            && self.data.len() == other.data.len()
+    }
+}
+
+impl ScanData {
+    /// The channel called `name` (`DIST1`, `RSSI1`...), 16-bit block first.
+    pub fn channel(&self, name: &str) -> Option<&Channel> {
+        self.channels_16bit
+            .iter()
+            .chain(&self.channels_8bit)
+            .find(|c| c.name == name)
+    }
+
+    /// Scan frequency in Hz as the telegram states it (1/100 Hz on the wire).
+    pub fn scan_frequency_hz(&self) -> f64 {
+        self.scan_frequency as f64 / 100.0
+    }
+}
+
+impl ScanData {
+    /// A streamed (`sSN`) LMS1xx scan with the header the real LMS111 recording sends
+    /// (version 1, device 1, status OK, 50 Hz, 36 kHz measurement frequency, no encoder, no
+    /// optional blocks) and no channels. Simulators fill in counters, stamps and channels.
+    pub fn lms1xx_template() -> Self {
+        ScanData {
+            command_type: "sSN".into(),
+            version: 1,
+            device_number: 1,
+            serial_number: 18090362,
+            device_status: [0, 0],
+            telegram_counter: 0,
+            scan_counter: 0,
+            time_since_startup_us: 0,
+            time_of_transmission_us: 0,
+            digital_inputs: [0, 0],
+            digital_outputs: [0, 0],
+            reserved_a: 0,
+            scan_frequency: 5000,
+            measurement_frequency: 360,
+            encoders: vec![],
+            channels_16bit: vec![],
+            channels_8bit: vec![],
+            position: None,
+            name: None,
+            comment: None,
+            time: None,
+            event: None,
+        }
+    }
+}
+
+impl Channel {
+    /// A `DIST1`-style channel with scale 1 and offset 0 (raw values in mm).
+    pub fn new(name: &str, start_angle: i32, angle_step: u16, data: Vec<u16>) -> Self {
+        Channel {
+            name: name.into(),
+            scale_factor: 1.0,
+            scale_offset: 0.0,
+            start_angle,
+            angle_step,
+            data,
+        }
+    }
+}
