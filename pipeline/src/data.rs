@@ -13,6 +13,7 @@ use crate::cloud::PointCloud;
 use crate::error::StageError;
 use crate::geom::PlaneSet;
 use crate::measurement::Measurement;
+use crate::scans::ScanTable;
 
 /// The kinds of value an edge can carry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, PartialOrd, Ord)]
@@ -88,6 +89,9 @@ pub struct Output {
     pub measurement: Option<Arc<Measurement>>,
     /// A small JSON summary for `report.json` (counts, statistics, the measurement...).
     pub summary: serde_json::Value,
+    /// Per-telegram facts from a scanner decoder, indexed by the cloud's `scan_index`
+    /// (not a port type: it travels with the cloud it describes).
+    pub scans: Option<Arc<ScanTable>>,
 }
 
 impl Output {
@@ -169,6 +173,13 @@ impl Input {
     }
     pub fn planes_opt(&self) -> Option<&Arc<PlaneSet>> {
         self.items.iter().find_map(|(_, o)| o.planes.as_ref())
+    }
+    /// The scan table of the input that provides the cloud, if it has one.
+    pub fn scans_opt(&self) -> Option<&Arc<ScanTable>> {
+        self.items
+            .iter()
+            .find(|(_, o)| o.cloud.is_some())
+            .and_then(|(_, o)| o.scans.as_ref())
     }
     pub fn calibration(&self) -> Result<&Arc<Calibration>, StageError> {
         self.one("calibration", |o| o.calibration.as_ref())

@@ -11,10 +11,12 @@ pub mod geom;
 pub mod labels;
 pub mod measurement;
 pub mod registry;
+pub mod scans;
 pub mod stage;
 
 pub use cloud::{Frame, PointCloud};
 pub use data::{Input, InputPort, Need, Output, PortType, Ports};
 pub use error::StageError;
 pub use registry::Registry;
+pub use scans::{ScanInfo, ScanTable};
 pub use stage::{BuildContext, RunContext, Stage};

@@ -4,9 +4,15 @@
 
 use bedscan_pipeline::Registry;
 
+pub mod decode_sick;
+pub mod deskew;
+pub mod transform;
+
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
-    let _ = registry;
+    registry.register::<decode_sick::DecodeSick>();
+    registry.register::<deskew::Deskew>();
+    registry.register::<transform::Transform>();
 }
 
 /// A registry with every built-in stage.

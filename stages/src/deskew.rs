@@ -1,0 +1,805 @@
+//! `deskew`: cloud in L -> cloud in R with the platform angle of every single beam
+//! (frames.md "The platform angle alpha and deskew", paper eq. (1)):
+//!
+//! `p_R = Rz(alpha(t_i)) * (p_L + (r, 0, 0))`, `t_i = beam time + time_offset`.
+//!
+//! alpha(t) comes from, in this order of precedence: an encoder log CSV, the telegram
+//! encoder block (encoder 0), or a constant rate. Sampled sources are interpolated linearly
+//! and never extrapolated: beams outside the samples are dropped and counted, and past
+//! `max_drop_share` the stage fails naming the first telegram affected. The range offset
+//! (measured = true + offset) is subtracted from every range before the point is placed.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use bedscan_pipeline::calibration::Calibration;
+use bedscan_pipeline::{
+    BuildContext, Frame, Input, Need, Output, PointCloud, PortType, Ports, RunContext, ScanTable,
+    Stage, StageError,
+};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::Deserialize;
+use serde_json::json;
+
+#[derive(Clone, Debug, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DeskewConfig {
+    /// Encoder log CSV with header `time_us,alpha_deg`: time on the scanner's unwrapped
+    /// microsecond time line, platform angle in degrees, continuous (no wrap at 360).
+    /// Empty string: not given. Takes precedence over the other sources.
+    #[serde(default)]
+    pub encoder_log: String,
+    /// Use the telegrams' encoder block (encoder 0): ticks per platform revolution.
+    /// `alpha = sign * (ticks - zero_ticks) * 360 / ticks_per_rev`, sampled at each
+    /// telegram's stamp. Used when `encoder_log` is not given.
+    #[serde(default)]
+    pub ticks_per_rev: Option<f64>,
+    /// Encoder-block tick count (unwrapped) at alpha = 0.
+    #[serde(default)]
+    pub zero_ticks: i64,
+    /// Encoder-block direction: 1 when ticks grow with alpha (counter-clockwise about
+    /// +z1), -1 otherwise.
+    #[serde(default = "default_sign")]
+    pub sign: i8,
+    /// Constant platform rate, degrees per second: `alpha = alpha0_deg + rate * (t - t_first)`
+    /// with t_first the time of beam 0 of the first telegram (stamp + `time_offset_s`; the
+    /// earliest beam when the cloud does not come straight from `decode_sick`). Used when neither `encoder_log` nor
+    /// `ticks_per_rev` is given.
+    #[serde(default)]
+    pub rate_deg_s: Option<f64>,
+    /// Platform angle at t_first for `rate_deg_s`, degrees.
+    #[serde(default)]
+    pub alpha0_deg: f64,
+    /// Offset between a telegram's stamp and its beam 0, seconds (frames.md "Beam time").
+    #[serde(default, alias = "time_offset")]
+    pub time_offset_s: f64,
+    /// Distance from the optical centre to the rotation axis along x0, metres (paper:
+    /// 16.8 mm).
+    #[serde(default = "default_r", alias = "r")]
+    pub r_m: f64,
+    /// Range offset to subtract from every range, metres (measured = true + offset).
+    /// Give this or `calibration`, not both.
+    #[serde(default)]
+    pub range_offset_m: Option<f64>,
+    /// Calibration file whose `range_offset_m` is subtracted from every range. Empty
+    /// string: not given.
+    #[serde(default)]
+    pub calibration: String,
+    /// Largest share (0..1) of beams outside the platform-angle samples that may be
+    /// dropped before the stage fails.
+    #[serde(default = "default_max_drop_share")]
+    pub max_drop_share: f64,
+}
+
+fn default_sign() -> i8 {
+    1
+}
+fn default_r() -> f64 {
+    0.0168
+}
+fn default_max_drop_share() -> f64 {
+    0.01
+}
+
+/// Where alpha comes from.
+#[derive(Clone, Debug)]
+enum AlphaSource {
+    /// Increasing sample times (s) and angles (deg), interpolated linearly.
+    Samples {
+        t: Vec<f64>,
+        alpha: Vec<f64>,
+    },
+    Rate {
+        alpha0: f64,
+        rate: f64,
+        t0: f64,
+    },
+}
+
+impl AlphaSource {
+    /// alpha at `t`, `None` outside the samples.
+    #[inline]
+    fn at(&self, t: f64) -> Option<f64> {
+        match self {
+            AlphaSource::Rate { alpha0, rate, t0 } => Some(alpha0 + rate * (t - t0)),
+            AlphaSource::Samples { t: ts, alpha } => {
+                let last = ts.len() - 1;
+                if t.is_nan() || t < ts[0] || t > ts[last] {
+                    return None;
+                }
+                let k = ts.partition_point(|&s| s <= t).min(last);
+                if k == 0 {
+                    return Some(alpha[0]);
+                }
+                let w = (t - ts[k - 1]) / (ts[k] - ts[k - 1]);
+                Some(alpha[k - 1] + w * (alpha[k] - alpha[k - 1]))
+            }
+        }
+    }
+}
+
+/// Reads an encoder log: header `time_us,alpha_deg`, then strictly increasing times.
+/// Errors name `file:line:column`.
+pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| StageError::file(path, format!("cannot read encoder log: {e}")))?;
+    let at = |line: usize, col: usize, msg: String| {
+        StageError::file(path, format!("line {line}:{col}: {msg}"))
+    };
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    match lines.next() {
+        Some((_, h)) if h.split(',').map(str::trim).eq(["time_us", "alpha_deg"]) => {}
+        Some((i, h)) => {
+            return Err(at(
+                i + 1,
+                1,
+                format!("header must be `time_us,alpha_deg`, found {:?}", h.trim()),
+            ))
+        }
+        None => return Err(StageError::file(path, "encoder log is empty")),
+    }
+    let (mut t, mut a) = (Vec::new(), Vec::new());
+    for (i, line) in lines {
+        let mut col = 1;
+        let mut vals = [0.0; 2];
+        let fields: Vec<&str> = line.split(',').collect();
+        if fields.len() != 2 {
+            return Err(at(
+                i + 1,
+                1,
+                format!("expected 2 comma-separated values, found {}", fields.len()),
+            ));
+        }
+        for (k, f) in fields.iter().enumerate() {
+            let v: f64 = f
+                .trim()
+                .parse()
+                .map_err(|_| at(i + 1, col, format!("{:?} is not a number", f.trim())))?;
+            if !v.is_finite() {
+                return Err(at(i + 1, col, format!("{v} is not finite")));
+            }
+            vals[k] = v;
+            col += f.len() + 1;
+        }
+        let ts = vals[0] * 1e-6;
+        if let Some(&prev) = t.last() {
+            if ts <= prev {
+                return Err(at(
+                    i + 1,
+                    1,
+                    format!(
+                        "time_us {} does not increase (previous {})",
+                        vals[0],
+                        prev * 1e6
+                    ),
+                ));
+            }
+        }
+        t.push(ts);
+        a.push(vals[1]);
+    }
+    if t.len() < 2 {
+        return Err(StageError::file(
+            path,
+            format!(
+                "encoder log has {} sample(s), at least 2 are needed",
+                t.len()
+            ),
+        ));
+    }
+    Ok((t, a))
+}
+
+pub struct Deskew {
+    config: DeskewConfig,
+    range_offset_m: f64,
+    range_offset_source: &'static str,
+}
+
+impl Deskew {
+    fn alpha_source(
+        &self,
+        times: &[f64],
+        scans: Option<&ScanTable>,
+    ) -> Result<(AlphaSource, String), StageError> {
+        let c = &self.config;
+        if !c.encoder_log.is_empty() {
+            let (t, alpha) = read_encoder_log(Path::new(&c.encoder_log))?;
+            return Ok((AlphaSource::Samples { t, alpha }, "encoder_log".into()));
+        }
+        if let Some(tpr) = c.ticks_per_rev {
+            let table = scans.ok_or_else(|| {
+                StageError::input("ticks_per_rev needs the telegram encoder block: put deskew directly after decode_sick")
+            })?;
+            let (mut t, mut alpha) = (Vec::new(), Vec::new());
+            for s in &table.scans {
+                let Some(ticks) = s.encoder_ticks else {
+                    continue;
+                };
+                if let Some(&prev) = t.last() {
+                    if s.time_s <= prev {
+                        return Err(StageError::failed(format!(
+                            "telegram {}: stamp {} s does not increase; cannot interpolate the encoder block",
+                            s.telegram_index, s.time_s
+                        )));
+                    }
+                }
+                t.push(s.time_s);
+                alpha.push(c.sign as f64 * (ticks - c.zero_ticks) as f64 * 360.0 / tpr);
+            }
+            if t.len() < 2 {
+                return Err(StageError::input(format!(
+                    "ticks_per_rev given, but only {} telegram(s) carry an encoder block (LMS1xx: enable it in LMDscandatacfg)",
+                    t.len()
+                )));
+            }
+            return Ok((AlphaSource::Samples { t, alpha }, "encoder_block".into()));
+        }
+        if let Some(rate) = c.rate_deg_s {
+            // Beam 0 of the first telegram; without the decoder's table, the earliest beam.
+            let t0 = match scans.and_then(|t| t.scans.first()) {
+                Some(first) => first.time_s + c.time_offset_s,
+                None => times.par_iter().copied().reduce(|| f64::INFINITY, f64::min),
+            };
+            return Ok((
+                AlphaSource::Rate {
+                    alpha0: c.alpha0_deg,
+                    rate,
+                    t0,
+                },
+                "constant_rate".into(),
+            ));
+        }
+        Err(StageError::param(
+            "encoder_log",
+            "no platform angle source: give encoder_log, ticks_per_rev or rate_deg_s",
+        ))
+    }
+
+    /// Deskews a cloud in L. `scans` is the decoder's table (telegram names in errors; the
+    /// encoder block).
+    pub fn apply(
+        &self,
+        cloud: &PointCloud,
+        scans: Option<&ScanTable>,
+    ) -> Result<(PointCloud, serde_json::Value), StageError> {
+        if cloud.frame != Frame::Lidar {
+            return Err(StageError::input(format!(
+                "deskew takes a cloud in frame L, got {}",
+                cloud.frame.letter()
+            )));
+        }
+        let times = cloud
+            .time_s
+            .as_ref()
+            .ok_or_else(|| StageError::input("the cloud has no beam times (time_s)"))?;
+        let ranges = cloud
+            .range_m
+            .as_ref()
+            .ok_or_else(|| StageError::input("the cloud has no ranges (range_m)"))?;
+        let c = &self.config;
+        let offset = c.time_offset_s;
+        let beam_times: Vec<f64> = times.par_iter().map(|t| t + offset).collect();
+        let (source, source_name) = self.alpha_source(&beam_times, scans)?;
+        // NaN marks "outside the samples"; the range is checked separately.
+        let alpha: Vec<f64> = beam_times
+            .par_iter()
+            .map(|&t| source.at(t).unwrap_or(f64::NAN))
+            .collect();
+        let outside = alpha.par_iter().filter(|a| a.is_nan()).count();
+        let keep: Vec<bool> = (alpha.par_iter(), ranges.par_iter())
+            .into_par_iter()
+            .map(|(a, &r)| !a.is_nan() && r as f64 - self.range_offset_m > 0.0)
+            .collect();
+        let n = cloud.len();
+        let share = if n == 0 {
+            0.0
+        } else {
+            outside as f64 / n as f64
+        };
+        let first_outside = alpha.iter().position(|a| a.is_nan());
+        let telegram_of = |i: usize| -> String {
+            let k = cloud.scan_index.as_ref().map(|s| s[i] as usize);
+            match (k, scans) {
+                (Some(k), Some(t)) if k < t.scans.len() => {
+                    format!(
+                        "telegram {} (scan {k}, byte offset {})",
+                        t.scans[k].telegram_index, t.scans[k].byte_offset
+                    )
+                }
+                (Some(k), _) => format!("scan {k}"),
+                _ => format!("point {i}"),
+            }
+        };
+        if share > c.max_drop_share {
+            let i = first_outside.expect("share > 0");
+            let range = match &source {
+                AlphaSource::Samples { t, .. } => format!("[{:.6}, {:.6}] s", t[0], t[t.len() - 1]),
+                AlphaSource::Rate { .. } => String::new(),
+            };
+            return Err(StageError::failed(format!(
+                "{outside} of {n} beams ({:.2}%) lie outside the {source_name} samples {range} (limit {:.2}%, option \
+                 max_drop_share); first affected: {} at beam time {:.6} s",
+                share * 100.0,
+                c.max_drop_share * 100.0,
+                telegram_of(i),
+                beam_times[i]
+            )));
+        }
+        let kept: Vec<u32> = (0..n as u32).filter(|&i| keep[i as usize]).collect();
+        let base = if kept.len() == n {
+            cloud.clone()
+        } else {
+            cloud.select(&kept)
+        };
+        let m = kept.len();
+        let (mut x, mut y, mut z) = (vec![0f32; m], vec![0f32; m], vec![0f32; m]);
+        let (mut a_out, mut r_out, mut t_out) = (vec![0f32; m], vec![0f32; m], vec![0f64; m]);
+        let r_axis = c.r_m;
+        (
+            x.par_iter_mut(),
+            y.par_iter_mut(),
+            z.par_iter_mut(),
+            a_out.par_iter_mut(),
+            r_out.par_iter_mut(),
+            t_out.par_iter_mut(),
+            kept.par_iter(),
+        )
+            .into_par_iter()
+            .for_each(|(x, y, z, a_o, r_o, t_o, &i)| {
+                let i = i as usize;
+                let p = cloud.point(i);
+                let measured = ranges[i] as f64;
+                let corrected = measured - self.range_offset_m;
+                // The beam direction from the L coordinates, so any L cloud works.
+                let norm = p.norm();
+                let p = if norm > 0.0 {
+                    p * (corrected / norm)
+                } else {
+                    p
+                };
+                let (s, co) = alpha[i].to_radians().sin_cos();
+                let px = p.x + r_axis;
+                *x = (co * px - s * p.y) as f32;
+                *y = (s * px + co * p.y) as f32;
+                *z = p.z as f32;
+                *a_o = alpha[i] as f32;
+                *r_o = corrected as f32;
+                *t_o = beam_times[i];
+            });
+        let (amin, amax) = a_out
+            .par_iter()
+            .fold(
+                || (f32::INFINITY, f32::NEG_INFINITY),
+                |(lo, hi), &a| (lo.min(a), hi.max(a)),
+            )
+            .reduce(
+                || (f32::INFINITY, f32::NEG_INFINITY),
+                |p, q| (p.0.min(q.0), p.1.max(q.1)),
+            );
+        let mut out = base.with_xyz(Frame::Rotation, x, y, z);
+        out.alpha_deg = Some(a_out.into());
+        out.range_m = Some(r_out.into());
+        out.time_s = Some(t_out.into());
+        let samples = match &source {
+            AlphaSource::Samples { t, .. } => {
+                json!({ "count": t.len(), "first_s": t[0], "last_s": t[t.len() - 1] })
+            }
+            AlphaSource::Rate { rate, t0, alpha0 } => {
+                json!({ "rate_deg_s": rate, "t_first_s": t0, "alpha0_deg": alpha0 })
+            }
+        };
+        let summary = json!({
+            "alpha_source": source_name,
+            "samples": samples,
+            "time_offset_s": offset,
+            "r_m": r_axis,
+            "range_offset_m": self.range_offset_m,
+            "range_offset_source": self.range_offset_source,
+            "beams": n,
+            "points": m,
+            "dropped_outside_samples": outside,
+            "dropped_nonpositive_range": n - m - outside,
+            "first_dropped": first_outside.map(telegram_of),
+            "alpha_min_deg": if m > 0 { Some(amin) } else { None },
+            "alpha_max_deg": if m > 0 { Some(amax) } else { None },
+        });
+        Ok((out, summary))
+    }
+}
+
+impl Stage for Deskew {
+    type Config = DeskewConfig;
+    const TYPE: &'static str = "deskew";
+    const SUMMARY: &'static str =
+        "cloud in L -> cloud in R: platform angle per beam (encoder log, telegram encoder, or rate), paper eq. (1)";
+
+    fn new(config: DeskewConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
+        if !config.r_m.is_finite() || config.r_m.abs() > 1.0 {
+            return Err(StageError::param(
+                "r_m",
+                format!(
+                    "{} m is not a plausible axis distance (|r| <= 1 m)",
+                    config.r_m
+                ),
+            ));
+        }
+        if !config.time_offset_s.is_finite() || config.time_offset_s.abs() > 1.0 {
+            return Err(StageError::param(
+                "time_offset_s",
+                format!(
+                    "{} s is not a plausible stamp offset (|offset| <= 1 s)",
+                    config.time_offset_s
+                ),
+            ));
+        }
+        if !(0.0..=1.0).contains(&config.max_drop_share) {
+            return Err(StageError::param(
+                "max_drop_share",
+                format!("{} is not in 0..1", config.max_drop_share),
+            ));
+        }
+        if config.sign != 1 && config.sign != -1 {
+            return Err(StageError::param(
+                "sign",
+                format!("{} must be 1 or -1", config.sign),
+            ));
+        }
+        if let Some(t) = config.ticks_per_rev {
+            if !(t.is_finite() && t > 0.0) {
+                return Err(StageError::param(
+                    "ticks_per_rev",
+                    format!("{t} must be a positive number"),
+                ));
+            }
+        }
+        if let Some(r) = config.rate_deg_s {
+            if !r.is_finite() {
+                return Err(StageError::param("rate_deg_s", "must be finite"));
+            }
+        }
+        if config.encoder_log.is_empty()
+            && config.ticks_per_rev.is_none()
+            && config.rate_deg_s.is_none()
+        {
+            return Err(StageError::param(
+                "encoder_log",
+                "no platform angle source: give encoder_log, ticks_per_rev or rate_deg_s",
+            ));
+        }
+        if !config.encoder_log.is_empty() && !Path::new(&config.encoder_log).is_file() {
+            return Err(StageError::param(
+                "encoder_log",
+                format!("{}: no such file", config.encoder_log),
+            ));
+        }
+        let (range_offset_m, range_offset_source) =
+            match (config.range_offset_m, config.calibration.is_empty()) {
+                (Some(_), false) => {
+                    return Err(StageError::param(
+                        "range_offset_m",
+                        "give range_offset_m or calibration, not both",
+                    ));
+                }
+                (Some(b), true) => {
+                    if !b.is_finite() || b.abs() > 1.0 {
+                        return Err(StageError::param(
+                            "range_offset_m",
+                            format!("{b} m is not a plausible range offset"),
+                        ));
+                    }
+                    (b, "range_offset_m")
+                }
+                (None, false) => (
+                    Calibration::load(&PathBuf::from(&config.calibration))?.range_offset_m,
+                    "calibration",
+                ),
+                (None, true) => (0.0, "none"),
+            };
+        Ok(Deskew {
+            config,
+            range_offset_m,
+            range_offset_source,
+        })
+    }
+
+    fn ports(&self) -> Ports {
+        Ports::new(&[(PortType::Cloud, Need::One)], &[PortType::Cloud])
+    }
+
+    fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
+        let cloud = input.cloud()?;
+        let scans = input.scans_opt();
+        let (out, summary) = self.apply(cloud, scans.map(|s| s.as_ref()))?;
+        let mut output = Output::cloud(out).with_summary(summary);
+        output.scans = scans.map(Arc::clone);
+        Ok(output)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decode_sick::{DecodeSick, DecodeSickConfig};
+    use bedscan_sick::{encode_scan_into, Channel, Dialect, Encoder, ScanData};
+    use nalgebra::Vector3;
+
+    /// A wall `x = wall_x` in R, an LMS1xx at `r` from the axis on a platform turning at
+    /// `rate` deg/s. Beam i of scan k fires at `t_k + offset + i * dt`; its range is cast
+    /// against the wall at the platform angle of that instant (closed form), in mm.
+    struct Sweep {
+        r: f64,
+        rate: f64,
+        alpha0: f64,
+        wall_x: f64,
+        offset: f64,
+        t0_us: u32,
+        scans: usize,
+        beams: usize,
+    }
+
+    const STEP: u16 = 5000; // 0.5 deg
+    const START: i32 = -450000;
+    const PERIOD_US: u32 = 20000;
+    /// Encoder ticks at alpha = 0: the sweep (30..44 deg, 1e-4 deg per tick) crosses the
+    /// u32 wrap at 37 deg.
+    const ENCODER_ZERO: i64 = (1 << 32) - 370_000;
+
+    impl Sweep {
+        fn dt(&self) -> f64 {
+            0.5 / 360.0 * PERIOD_US as f64 * 1e-6
+        }
+        fn alpha(&self, t: f64) -> f64 {
+            self.alpha0 + self.rate * (t - self.t0_us as f64 * 1e-6)
+        }
+        /// Range to the wall, metres, or 0 when the beam misses it.
+        fn range(&self, alpha_deg: f64, theta_deg: f64) -> f64 {
+            let (sa, ca) = alpha_deg.to_radians().sin_cos();
+            let ct = theta_deg.to_radians().cos();
+            let origin_x = ca * self.r;
+            let dir_x = -sa * ct;
+            let rho = (self.wall_x - origin_x) / dir_x;
+            if dir_x > 1e-3 && rho > 0.05 && rho < 30.0 {
+                rho
+            } else {
+                0.0
+            }
+        }
+        fn write(&self, dir: &Path, ticks_per_rev: Option<f64>) -> PathBuf {
+            let mut bytes = Vec::new();
+            for k in 0..self.scans {
+                let stamp = self.t0_us.wrapping_add(PERIOD_US * k as u32);
+                let t_scan = self.t0_us as f64 * 1e-6 + (PERIOD_US as f64 * k as f64) * 1e-6;
+                let data = (0..self.beams)
+                    .map(|i| {
+                        let t = t_scan + self.offset + i as f64 * self.dt();
+                        let theta = (START as f64 + i as f64 * STEP as f64) * 1e-4;
+                        (self.range(self.alpha(t), theta) * 1000.0).round() as u16
+                    })
+                    .collect();
+                let mut s = ScanData::lms1xx_template();
+                s.scan_counter = k as u16;
+                s.telegram_counter = k as u16;
+                s.time_since_startup_us = stamp;
+                if let Some(tpr) = ticks_per_rev {
+                    let ticks = (self.alpha(t_scan) / 360.0 * tpr).round() as i64 + ENCODER_ZERO;
+                    s.encoders = vec![Encoder {
+                        position: ticks as u32,
+                        speed: 0,
+                    }];
+                }
+                s.channels_16bit = vec![Channel::new("DIST1", START, STEP, data)];
+                encode_scan_into(&s, Dialect::ColaB, &mut bytes).unwrap();
+            }
+            let p = dir.join("sweep.cola");
+            std::fs::write(&p, bytes).unwrap();
+            p
+        }
+    }
+
+    fn decode(path: &Path) -> Output {
+        let cfg: DecodeSickConfig = serde_json::from_value(json!({ "file": path })).unwrap();
+        DecodeSick::new(cfg, &BuildContext::default())
+            .unwrap()
+            .run(&Input::default(), &RunContext::default())
+            .unwrap()
+    }
+
+    fn deskew(opts: serde_json::Value, input: Output) -> Result<Output, StageError> {
+        let cfg: DeskewConfig = serde_json::from_value(opts).unwrap();
+        Deskew::new(cfg, &BuildContext::default())?
+            .run(&Input::single(input), &RunContext::default())
+    }
+
+    fn wall_error(c: &PointCloud, wall_x: f64) -> f64 {
+        c.x.iter()
+            .map(|&x| (x as f64 - wall_x).abs())
+            .fold(0.0, f64::max)
+    }
+
+    fn sweep() -> Sweep {
+        // 12 deg/s, a wall 5 m away: the sweep of one scan spans 0.18 deg, ~15 mm at 5 m.
+        Sweep {
+            r: 0.0168,
+            rate: 12.0,
+            alpha0: 30.0,
+            wall_x: 5.0,
+            offset: 0.0,
+            t0_us: 4_294_000_000,
+            scans: 60,
+            beams: 541,
+        }
+    }
+
+    #[test]
+    fn equation_1_closed_form() {
+        // One beam per case, constant rate: compare with the formula written out by hand.
+        let (rho, theta, t, r, alpha0, rate) = (4.0f64, 37.5f64, 2.5f64, 0.0168, 10.0, 12.0);
+        let p_l = Vector3::new(
+            0.0,
+            rho * theta.to_radians().cos(),
+            rho * theta.to_radians().sin(),
+        );
+        let mut cloud = PointCloud::from_points(Frame::Lidar, &[p_l, p_l]);
+        cloud.time_s = Some(vec![2.0, t].into());
+        cloud.range_m = Some(vec![rho as f32; 2].into());
+        let out = deskew(
+            json!({ "rate_deg_s": rate, "alpha0_deg": alpha0, "r_m": r, "range_offset_m": 0.01 }),
+            Output::cloud(cloud),
+        )
+        .unwrap();
+        let c = out.cloud.unwrap();
+        let a = (alpha0 + rate * (t - 2.0)).to_radians();
+        let rc = rho - 0.01;
+        let (yl, zl) = (rc * theta.to_radians().cos(), rc * theta.to_radians().sin());
+        let want = Vector3::new(a.cos() * r - a.sin() * yl, a.sin() * r + a.cos() * yl, zl);
+        assert!(
+            (c.point(1) - want).norm() < 2e-6,
+            "{} vs {want}",
+            c.point(1)
+        );
+        assert!((c.alpha_deg.as_ref().unwrap()[1] as f64 - alpha0 - 6.0).abs() < 1e-5);
+        assert!((c.range_m.as_ref().unwrap()[1] as f64 - rc).abs() < 1e-6);
+        assert_eq!(c.frame, Frame::Rotation);
+    }
+
+    #[test]
+    fn flat_wall_is_flat_with_deskew_and_bent_without() {
+        let dir = tempfile::tempdir().unwrap();
+        let sw = sweep();
+        let cap = sw.write(dir.path(), None);
+        let decoded = decode(&cap);
+        let out = deskew(
+            json!({ "rate_deg_s": sw.rate, "alpha0_deg": sw.alpha0, "r_m": sw.r }),
+            decoded.clone(),
+        )
+        .unwrap();
+        let c = out.cloud.unwrap();
+        assert!(c.len() > 10_000, "{}", c.len());
+        // 1 mm range quantisation is all that is left.
+        let flat = wall_error(&c, sw.wall_x);
+        assert!(flat < 0.001, "deskewed wall off by {flat} m");
+        // One alpha per telegram (its stamp) instead: the wall bends by ~15 mm at the far end.
+        let mut no_time = (*decoded.cloud.clone().unwrap()).clone();
+        let table = decoded.scans.clone().unwrap();
+        let si = no_time.scan_index.clone().unwrap();
+        no_time.time_s = Some(
+            si.iter()
+                .map(|&k| table.scans[k as usize].time_s)
+                .collect::<Vec<_>>()
+                .into(),
+        );
+        let skewed = deskew(
+            json!({ "rate_deg_s": sw.rate, "alpha0_deg": sw.alpha0, "r_m": sw.r }),
+            Output::cloud(no_time),
+        )
+        .unwrap();
+        let bent = wall_error(&skewed.cloud.unwrap(), sw.wall_x);
+        assert!(
+            bent > 0.005,
+            "without deskew the wall is off by only {bent} m"
+        );
+    }
+
+    #[test]
+    fn encoder_log_and_time_offset() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sw = sweep();
+        sw.offset = 0.0021;
+        let cap = sw.write(dir.path(), None);
+        // Encoder log sampled every 7 ms across the sweep and beyond; the platform turns
+        // uniformly, so linear interpolation is exact.
+        let log = dir.path().join("enc.csv");
+        let t0 = sw.t0_us as f64;
+        let mut text = String::from("time_us,alpha_deg\n");
+        for k in 0..250 {
+            let t_us = t0 - 5000.0 + 7000.0 * k as f64;
+            text += &format!("{t_us},{}\n", sw.alpha(t_us * 1e-6));
+        }
+        std::fs::write(&log, text).unwrap();
+        let flat = deskew(
+            json!({ "encoder_log": log, "time_offset_s": sw.offset }),
+            decode(&cap),
+        )
+        .unwrap();
+        assert_eq!(flat.summary["alpha_source"], "encoder_log");
+        assert_eq!(flat.summary["dropped_outside_samples"], 0);
+        assert!(wall_error(&flat.cloud.unwrap(), sw.wall_x) < 0.001);
+        // Ignoring the 2.1 ms offset puts every beam 0.025 deg off: measurable at 5 m.
+        let off = deskew(json!({ "encoder_log": log }), decode(&cap)).unwrap();
+        assert!(wall_error(&off.cloud.unwrap(), sw.wall_x) > 0.0015);
+    }
+
+    #[test]
+    fn encoder_block_unwraps_and_never_extrapolates() {
+        let dir = tempfile::tempdir().unwrap();
+        let sw = sweep();
+        let tpr = 3_600_000.0;
+        let cap = sw.write(dir.path(), Some(tpr));
+        let opts = json!({ "ticks_per_rev": tpr, "zero_ticks": ENCODER_ZERO, "r_m": sw.r, "max_drop_share": 0.05 });
+        let out = deskew(opts.clone(), decode(&cap)).unwrap();
+        assert_eq!(out.summary["alpha_source"], "encoder_block");
+        // The last telegram's beams after its stamp have no later sample: dropped.
+        let last_scan_beams =
+            out.summary["beams"].as_u64().unwrap() - out.summary["points"].as_u64().unwrap();
+        assert_eq!(
+            out.summary["dropped_outside_samples"].as_u64().unwrap(),
+            last_scan_beams
+        );
+        assert!(last_scan_beams > 0);
+        let c = out.cloud.unwrap();
+        let si = c.scan_index.as_ref().unwrap();
+        assert!(si.iter().all(|&k| k < 59));
+        // Ticks started just below the u32 wrap and crossed it; alpha is continuous.
+        assert!(
+            wall_error(&c, sw.wall_x) < 0.0012,
+            "{}",
+            wall_error(&c, sw.wall_x)
+        );
+        // The default 1% limit: one telegram in 60 is more; the error names it.
+        let mut strict = opts;
+        strict["max_drop_share"] = json!(0.01);
+        let e = deskew(strict, decode(&cap)).err().unwrap().to_string();
+        assert!(e.contains("first affected: telegram 59 (scan 59"), "{e}");
+    }
+
+    #[test]
+    fn options_and_logs_are_checked() {
+        let bad = |v: serde_json::Value, what: &str| {
+            let cfg: DeskewConfig = serde_json::from_value(v).unwrap();
+            let e = Deskew::new(cfg, &BuildContext::default())
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(e.contains(what), "{e}");
+        };
+        bad(json!({}), "no platform angle source");
+        bad(json!({ "rate_deg_s": 1.0, "sign": 2 }), "`sign`");
+        bad(
+            json!({ "rate_deg_s": 1.0, "range_offset_m": 0.1, "calibration": "c.yaml" }),
+            "not both",
+        );
+        bad(json!({ "encoder_log": "/nonexistent.csv" }), "no such file");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("e.csv");
+        std::fs::write(&p, "time_us,alpha_deg\n1,0\n2,x\n").unwrap();
+        let e = read_encoder_log(&p).err().unwrap().to_string();
+        assert!(e.contains("line 3:3") && e.contains("\"x\""), "{e}");
+        std::fs::write(&p, "time_us,alpha_deg\n2,0\n2,1\n").unwrap();
+        assert!(read_encoder_log(&p)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("line 3:1"));
+        std::fs::write(&p, "t,a\n").unwrap();
+        assert!(read_encoder_log(&p)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("header"));
+    }
+}
