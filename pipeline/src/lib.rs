@@ -10,6 +10,7 @@ pub mod error;
 pub mod geom;
 pub mod labels;
 pub mod measurement;
+pub mod plugin_host;
 pub mod registry;
 pub mod stage;
 

@@ -2,11 +2,13 @@
 //! its config struct, docs, `Stage` impl and tests, then add one line to
 //! [`register_builtin`].
 
+pub mod plugin;
+
 use bedscan_pipeline::Registry;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
-    let _ = registry;
+    registry.register::<plugin::PluginStage>();
 }
 
 /// A registry with every built-in stage.
