@@ -16,7 +16,13 @@ fn faults_source() -> PathBuf {
 /// Builds the faults plugin with `define` (None: the correct variant) under a unique name.
 fn build(dir: &Path, variant: &str, define: Option<&str>) -> PathBuf {
     let defines: Vec<&str> = define.into_iter().collect();
-    build_c_plugin(&faults_source(), &format!("faults_{variant}"), &defines, dir).unwrap()
+    build_c_plugin(
+        &faults_source(),
+        &format!("faults_{variant}"),
+        &defines,
+        dir,
+    )
+    .unwrap()
 }
 
 fn cloud(n: usize) -> PointCloud {
@@ -29,7 +35,9 @@ fn outstanding(path: &Path) -> i32 {
     // The same path resolves to the library the host already loaded (dlopen refcounts it).
     unsafe {
         let lib = libloading::Library::new(path).unwrap();
-        let f = lib.get::<unsafe extern "C" fn() -> i32>(b"faults_outstanding\0").unwrap();
+        let f = lib
+            .get::<unsafe extern "C" fn() -> i32>(b"faults_outstanding\0")
+            .unwrap();
         let n = f();
         std::mem::forget(lib);
         n
@@ -50,7 +58,10 @@ fn a_correct_plugin_loads_once_runs_and_has_its_results_freed() {
     assert_eq!(plugin.name, "faults");
     assert_eq!(plugin.version, "0.0.1");
     assert!(!plugin.returns_planes);
-    assert!(Arc::ptr_eq(&plugin, &plugin_host::load(&path).unwrap()), "loaded twice");
+    assert!(
+        Arc::ptr_eq(&plugin, &plugin_host::load(&path).unwrap()),
+        "loaded twice"
+    );
     let instance = plugin.create(&serde_json::json!({})).unwrap();
     let out = instance.segment(&cloud(10), None).unwrap();
     assert_eq!(out.labels, vec![bedscan_pipeline::labels::OTHER; 10]);
@@ -85,7 +96,17 @@ fn wrong_abi_major_is_rejected_before_any_call() {
     let dir = tempfile::tempdir().unwrap();
     let path = build(dir.path(), "abi", Some("FAULT_WRONG_ABI"));
     let err = plugin_host::load(&path).unwrap_err();
-    assert!(matches!(err, PluginError::WrongAbi { major: 2, minor: 0, .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PluginError::WrongAbi {
+                major: 2,
+                minor: 0,
+                ..
+            }
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("ABI 2.0"), "{err}");
     assert_names_file(&err, &path);
 }
@@ -95,7 +116,10 @@ fn a_descriptor_smaller_than_abi_1_0_is_rejected_before_any_call() {
     let dir = tempfile::tempdir().unwrap();
     let path = build(dir.path(), "small", Some("FAULT_SMALL_STRUCT"));
     let err = plugin_host::load(&path).unwrap_err();
-    assert!(matches!(err, PluginError::StructSize { found: 24, .. }), "{err}");
+    assert!(
+        matches!(err, PluginError::StructSize { found: 24, .. }),
+        "{err}"
+    );
     assert_names_file(&err, &path);
 }
 
@@ -113,9 +137,15 @@ fn create_error_carries_the_plugins_message() {
     let dir = tempfile::tempdir().unwrap();
     let path = build(dir.path(), "create", Some("FAULT_CREATE_ERROR"));
     let plugin = plugin_host::load(&path).unwrap();
-    let err = plugin.create(&serde_json::json!({"threshold": -1})).unwrap_err();
+    let err = plugin
+        .create(&serde_json::json!({"threshold": -1}))
+        .unwrap_err();
     assert!(matches!(err, PluginError::Create { .. }), "{err}");
-    assert!(err.to_string().contains("option `threshold`: must be positive"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("option `threshold`: must be positive"),
+        "{err}"
+    );
     assert_names_file(&err, &path);
 }
 
@@ -123,10 +153,17 @@ fn create_error_carries_the_plugins_message() {
 fn segment_error_carries_the_plugins_message() {
     let dir = tempfile::tempdir().unwrap();
     let path = build(dir.path(), "segment", Some("FAULT_SEGMENT_ERROR"));
-    let instance = plugin_host::load(&path).unwrap().create(&serde_json::json!({})).unwrap();
+    let instance = plugin_host::load(&path)
+        .unwrap()
+        .create(&serde_json::json!({}))
+        .unwrap();
     let err = instance.segment(&cloud(7), None).unwrap_err();
     assert!(matches!(err, PluginError::Segment { .. }), "{err}");
-    assert!(err.to_string().contains("found no bed floor among 7 points"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("found no bed floor among 7 points"),
+        "{err}"
+    );
     assert_names_file(&err, &path);
 }
 
@@ -134,10 +171,27 @@ fn segment_error_carries_the_plugins_message() {
 fn wrong_label_count_is_rejected_and_the_buffer_still_freed() {
     let dir = tempfile::tempdir().unwrap();
     let path = build(dir.path(), "count", Some("FAULT_LABEL_COUNT"));
-    let instance = plugin_host::load(&path).unwrap().create(&serde_json::json!({})).unwrap();
+    let instance = plugin_host::load(&path)
+        .unwrap()
+        .create(&serde_json::json!({}))
+        .unwrap();
     let err = instance.segment(&cloud(10), None).unwrap_err();
-    assert!(matches!(err, PluginError::LabelCount { got: 9, expected: 10, .. }), "{err}");
-    assert!(err.to_string().contains("returned 9 labels for a cloud of 10 points"), "{err}");
+    assert!(
+        matches!(
+            err,
+            PluginError::LabelCount {
+                got: 9,
+                expected: 10,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(
+        err.to_string()
+            .contains("returned 9 labels for a cloud of 10 points"),
+        "{err}"
+    );
     assert_names_file(&err, &path);
     assert_eq!(outstanding(&path), 0);
 }
@@ -146,13 +200,27 @@ fn wrong_label_count_is_rejected_and_the_buffer_still_freed() {
 fn unknown_label_is_rejected_with_its_value_and_position() {
     let dir = tempfile::tempdir().unwrap();
     let path = build(dir.path(), "label", Some("FAULT_UNKNOWN_LABEL"));
-    let instance = plugin_host::load(&path).unwrap().create(&serde_json::json!({})).unwrap();
+    let instance = plugin_host::load(&path)
+        .unwrap()
+        .create(&serde_json::json!({}))
+        .unwrap();
     let err = instance.segment(&cloud(10), None).unwrap_err();
     assert!(
-        matches!(err, PluginError::UnknownLabel { label: 42, index: 3, count: 1, .. }),
+        matches!(
+            err,
+            PluginError::UnknownLabel {
+                label: 42,
+                index: 3,
+                count: 1,
+                ..
+            }
+        ),
         "{err}"
     );
-    assert!(err.to_string().contains("unknown label 42 at point 3"), "{err}");
+    assert!(
+        err.to_string().contains("unknown label 42 at point 3"),
+        "{err}"
+    );
     assert_names_file(&err, &path);
     assert_eq!(outstanding(&path), 0);
 }
