@@ -115,7 +115,7 @@ struct ScanPlan<'a> {
 }
 
 /// Splits `v` into consecutive pieces of the given lengths.
-fn split_mut<'a, T>(mut v: &'a mut [T], lens: impl Iterator<Item = usize>) -> Vec<&'a mut [T]> {
+fn split_mut<T>(mut v: &mut [T], lens: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
     let mut out = Vec::new();
     for n in lens {
         let (head, tail) = v.split_at_mut(n);

@@ -6,12 +6,14 @@ use bedscan_pipeline::Registry;
 
 pub mod decode_sick;
 pub mod deskew;
+pub mod plugin;
 pub mod transform;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<decode_sick::DecodeSick>();
     registry.register::<deskew::Deskew>();
+    registry.register::<plugin::PluginStage>();
     registry.register::<transform::Transform>();
 }
 
