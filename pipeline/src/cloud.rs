@@ -20,6 +20,12 @@ use serde::{Deserialize, Serialize};
 /// One attribute for every point.
 pub type Column<T> = Arc<[T]>;
 
+/// A column of `n` copies of `value`, allocated once. Fill it in place through
+/// `Arc::get_mut` (it is unique until shared); unlike `Vec::into`, nothing is copied.
+pub fn new_column<T: Clone>(n: usize, value: T) -> Column<T> {
+    std::iter::repeat_n(value, n).collect()
+}
+
 /// The coordinate frame the points are in (see `shared/spec/frames.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Frame {

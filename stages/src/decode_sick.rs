@@ -11,6 +11,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use bedscan_pipeline::cloud::new_column;
 use bedscan_pipeline::{
     BuildContext, Frame, Input, Output, PointCloud, PortType, Ports, RunContext, ScanInfo,
     ScanTable, Stage, StageError,
@@ -209,21 +210,29 @@ impl DecodeSick {
         let beams: usize = plans.iter().flatten().map(|p| p.dist.data.len()).sum();
         let n: usize = plans.iter().flatten().map(|p| p.kept).sum();
         let lens = || plans.iter().map(|p| p.as_ref().map_or(0, |p| p.kept));
-        // x is 0 for every beam: the scan plane is y0-z0.
-        let (x, mut y, mut z) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-        let (mut range, mut angle, mut time) = (vec![0f32; n], vec![0f32; n], vec![0f64; n]);
-        let (mut scan_index, mut beam_index, mut intensity) =
-            (vec![0u32; n], vec![0u16; n], vec![0u16; n]);
+        let mut y = new_column(n, 0f32);
+        let mut z = new_column(n, 0f32);
+        let mut range = new_column(n, 0f32);
+        let mut angle = new_column(n, 0f32);
+        let mut time = new_column(n, 0f64);
+        let mut scan_index = new_column(n, 0u32);
+        let mut beam_index = new_column(n, 0u16);
+        let mut intensity = new_column(if any_intensity { n } else { 0 }, 0u16);
+        let unique = "a new column is unique";
+        let intensity_lens = || lens().map(|k| if any_intensity { k } else { 0 });
         (
             plans.par_iter().enumerate(),
-            split_mut(&mut y, lens()),
-            split_mut(&mut z, lens()),
-            split_mut(&mut range, lens()),
-            split_mut(&mut angle, lens()),
-            split_mut(&mut time, lens()),
-            split_mut(&mut scan_index, lens()),
-            split_mut(&mut beam_index, lens()),
-            split_mut(&mut intensity, lens()),
+            split_mut(Arc::get_mut(&mut y).expect(unique), lens()),
+            split_mut(Arc::get_mut(&mut z).expect(unique), lens()),
+            split_mut(Arc::get_mut(&mut range).expect(unique), lens()),
+            split_mut(Arc::get_mut(&mut angle).expect(unique), lens()),
+            split_mut(Arc::get_mut(&mut time).expect(unique), lens()),
+            split_mut(Arc::get_mut(&mut scan_index).expect(unique), lens()),
+            split_mut(Arc::get_mut(&mut beam_index).expect(unique), lens()),
+            split_mut(
+                Arc::get_mut(&mut intensity).expect(unique),
+                intensity_lens(),
+            ),
         )
             .into_par_iter()
             .for_each(|((k, plan), y, z, range, angle, time, si, bi, inten)| {
@@ -242,19 +251,21 @@ impl DecodeSick {
                     time[j] = p.time_s + i as f64 * p.dt_s;
                     si[j] = k as u32;
                     bi[j] = i as u16;
-                    inten[j] = p.intensity.map_or(0, |c| c.data[i]);
+                    if let Some(c) = p.intensity {
+                        inten[j] = c.data[i];
+                    }
                     j += 1;
                 }
             });
-        let mut cloud = PointCloud::from_xyz(Frame::Lidar, x, y, z);
-        cloud.range_m = Some(range.into());
-        cloud.beam_angle_deg = Some(angle.into());
-        cloud.time_s = Some(time.into());
-        cloud.scan_index = Some(scan_index.into());
-        cloud.beam_index = Some(beam_index.into());
-        if any_intensity {
-            cloud.intensity = Some(intensity.into());
-        }
+        // x is 0 for every beam: the scan plane is y0-z0.
+        let mut cloud = PointCloud::from_xyz(Frame::Lidar, vec![], vec![], vec![]);
+        (cloud.x, cloud.y, cloud.z) = (new_column(n, 0.0), y, z);
+        cloud.range_m = Some(range);
+        cloud.beam_angle_deg = Some(angle);
+        cloud.time_s = Some(time);
+        cloud.scan_index = Some(scan_index);
+        cloud.beam_index = Some(beam_index);
+        cloud.intensity = any_intensity.then_some(intensity);
         let s = &cap.stats;
         let summary = json!({
             "file": self.config.file,

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use bedscan_pipeline::calibration::Calibration;
+use bedscan_pipeline::cloud::new_column;
 use bedscan_pipeline::{
     BuildContext, Frame, Input, Need, Output, PointCloud, PortType, Ports, RunContext, ScanTable,
     Stage, StageError,
@@ -243,7 +244,9 @@ impl Deskew {
             // Beam 0 of the first telegram; without the decoder's table, the earliest beam.
             let t0 = match scans.and_then(|t| t.scans.first()) {
                 Some(first) => first.time_s + c.time_offset_s,
-                None => times.par_iter().copied().reduce(|| f64::INFINITY, f64::min),
+                None => {
+                    times.par_iter().copied().reduce(|| f64::INFINITY, f64::min) + c.time_offset_s
+                }
             };
             return Ok((
                 AlphaSource::Rate {
@@ -283,25 +286,21 @@ impl Deskew {
             .ok_or_else(|| StageError::input("the cloud has no ranges (range_m)"))?;
         let c = &self.config;
         let offset = c.time_offset_s;
-        let beam_times: Vec<f64> = times.par_iter().map(|t| t + offset).collect();
-        let (source, source_name) = self.alpha_source(&beam_times, scans)?;
-        // NaN marks "outside the samples"; the range is checked separately.
-        let alpha: Vec<f64> = beam_times
+        let (source, source_name) = self.alpha_source(times, scans)?;
+        // alpha per beam, NaN outside the samples; everything else is derived on the fly.
+        let alpha: Vec<f64> = times
             .par_iter()
-            .map(|&t| source.at(t).unwrap_or(f64::NAN))
+            .map(|&t| source.at(t + offset).unwrap_or(f64::NAN))
             .collect();
-        let outside = alpha.par_iter().filter(|a| a.is_nan()).count();
-        let keep: Vec<bool> = (alpha.par_iter(), ranges.par_iter())
-            .into_par_iter()
-            .map(|(a, &r)| !a.is_nan() && r as f64 - self.range_offset_m > 0.0)
-            .collect();
+        let keep = |i: usize| !alpha[i].is_nan() && ranges[i] as f64 - self.range_offset_m > 0.0;
         let n = cloud.len();
+        let outside = alpha.par_iter().filter(|a| a.is_nan()).count();
         let share = if n == 0 {
             0.0
         } else {
             outside as f64 / n as f64
         };
-        let first_outside = alpha.iter().position(|a| a.is_nan());
+        let first_outside = alpha.par_iter().position_first(|a| a.is_nan());
         let telegram_of = |i: usize| -> String {
             let k = cloud.scan_index.as_ref().map(|s| s[i] as usize);
             match (k, scans) {
@@ -327,34 +326,54 @@ impl Deskew {
                 share * 100.0,
                 c.max_drop_share * 100.0,
                 telegram_of(i),
-                beam_times[i]
+                times[i] + offset
             )));
         }
-        let kept: Vec<u32> = (0..n as u32).filter(|&i| keep[i as usize]).collect();
-        let base = if kept.len() == n {
-            cloud.clone()
-        } else {
-            cloud.select(&kept)
+        let m = (0..n).into_par_iter().filter(|&i| keep(i)).count();
+        let kept: Option<Vec<u32>> = (m < n).then(|| {
+            (0..n as u32)
+                .into_par_iter()
+                .filter(|&i| keep(i as usize))
+                .collect()
+        });
+        // Columns that pass through: shared when nothing is dropped, else gathered (except
+        // the ones replaced below).
+        let base = match &kept {
+            None => cloud.clone(),
+            Some(k) => PointCloud {
+                time_s: None,
+                range_m: None,
+                alpha_deg: None,
+                ..cloud.clone()
+            }
+            .select(k),
         };
-        let m = kept.len();
-        let (mut x, mut y, mut z) = (vec![0f32; m], vec![0f32; m], vec![0f32; m]);
-        let (mut a_out, mut r_out, mut t_out) = (vec![0f32; m], vec![0f32; m], vec![0f64; m]);
+        let (mut x, mut y, mut z) = (
+            new_column(m, 0f32),
+            new_column(m, 0f32),
+            new_column(m, 0f32),
+        );
+        let (mut a_out, mut r_out, mut t_out) = (
+            new_column(m, 0f32),
+            new_column(m, 0f32),
+            new_column(m, 0f64),
+        );
         let r_axis = c.r_m;
+        let unique = "a new column is unique";
         (
-            x.par_iter_mut(),
-            y.par_iter_mut(),
-            z.par_iter_mut(),
-            a_out.par_iter_mut(),
-            r_out.par_iter_mut(),
-            t_out.par_iter_mut(),
-            kept.par_iter(),
+            Arc::get_mut(&mut x).expect(unique).par_iter_mut(),
+            Arc::get_mut(&mut y).expect(unique).par_iter_mut(),
+            Arc::get_mut(&mut z).expect(unique).par_iter_mut(),
+            Arc::get_mut(&mut a_out).expect(unique).par_iter_mut(),
+            Arc::get_mut(&mut r_out).expect(unique).par_iter_mut(),
+            Arc::get_mut(&mut t_out).expect(unique).par_iter_mut(),
         )
             .into_par_iter()
-            .for_each(|(x, y, z, a_o, r_o, t_o, &i)| {
-                let i = i as usize;
+            .enumerate()
+            .for_each(|(j, (x, y, z, a_o, r_o, t_o))| {
+                let i = kept.as_ref().map_or(j, |k| k[j] as usize);
                 let p = cloud.point(i);
-                let measured = ranges[i] as f64;
-                let corrected = measured - self.range_offset_m;
+                let corrected = ranges[i] as f64 - self.range_offset_m;
                 // The beam direction from the L coordinates, so any L cloud works.
                 let norm = p.norm();
                 let p = if norm > 0.0 {
@@ -369,7 +388,7 @@ impl Deskew {
                 *z = p.z as f32;
                 *a_o = alpha[i] as f32;
                 *r_o = corrected as f32;
-                *t_o = beam_times[i];
+                *t_o = times[i] + offset;
             });
         let (amin, amax) = a_out
             .par_iter()
@@ -381,10 +400,16 @@ impl Deskew {
                 || (f32::INFINITY, f32::NEG_INFINITY),
                 |p, q| (p.0.min(q.0), p.1.max(q.1)),
             );
-        let mut out = base.with_xyz(Frame::Rotation, x, y, z);
-        out.alpha_deg = Some(a_out.into());
-        out.range_m = Some(r_out.into());
-        out.time_s = Some(t_out.into());
+        let out = PointCloud {
+            frame: Frame::Rotation,
+            x,
+            y,
+            z,
+            alpha_deg: Some(a_out),
+            range_m: Some(r_out),
+            time_s: Some(t_out),
+            ..base
+        };
         let samples = match &source {
             AlphaSource::Samples { t, .. } => {
                 json!({ "count": t.len(), "first_s": t[0], "last_s": t[t.len() - 1] })

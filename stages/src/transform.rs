@@ -3,8 +3,10 @@
 //! outputs a calibration; it must be a rigid motion, or the stage refuses it.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use bedscan_pipeline::calibration::{from_rows, Calibration, Rows4};
+use bedscan_pipeline::cloud::new_column;
 use bedscan_pipeline::geom::check_rigid;
 use bedscan_pipeline::{
     BuildContext, Frame, Input, Need, Output, PointCloud, PortType, Ports, RunContext, Stage,
@@ -46,8 +48,17 @@ pub struct Transform {
 /// Applies a 4x4 rigid motion to every point, in f64, in parallel.
 pub fn transform_cloud(cloud: &PointCloud, m: &Matrix4<f64>, frame: Frame) -> PointCloud {
     let n = cloud.len();
-    let (mut x, mut y, mut z) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-    (x.par_iter_mut(), y.par_iter_mut(), z.par_iter_mut())
+    let (mut x, mut y, mut z) = (
+        new_column(n, 0f32),
+        new_column(n, 0f32),
+        new_column(n, 0f32),
+    );
+    let unique = "a new column is unique";
+    (
+        Arc::get_mut(&mut x).expect(unique).par_iter_mut(),
+        Arc::get_mut(&mut y).expect(unique).par_iter_mut(),
+        Arc::get_mut(&mut z).expect(unique).par_iter_mut(),
+    )
         .into_par_iter()
         .enumerate()
         .for_each(|(i, (x, y, z))| {
@@ -55,7 +66,13 @@ pub fn transform_cloud(cloud: &PointCloud, m: &Matrix4<f64>, frame: Frame) -> Po
             let q = m * Vector4::new(p.x, p.y, p.z, 1.0);
             (*x, *y, *z) = (q.x as f32, q.y as f32, q.z as f32);
         });
-    cloud.with_xyz(frame, x, y, z)
+    PointCloud {
+        frame,
+        x,
+        y,
+        z,
+        ..cloud.clone()
+    }
 }
 
 impl Stage for Transform {
@@ -154,7 +171,6 @@ impl Stage for Transform {
 mod tests {
     use super::*;
     use nalgebra::Vector3;
-    use std::sync::Arc;
 
     fn build(v: serde_json::Value) -> Result<Transform, StageError> {
         Transform::new(serde_json::from_value(v).unwrap(), &BuildContext::default())
