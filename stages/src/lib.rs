@@ -4,9 +4,14 @@
 
 use bedscan_pipeline::Registry;
 
+pub mod bed_fit;
+#[cfg(test)]
+pub(crate) mod bed_scene_test;
+pub mod segment_bed;
+
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
-    let _ = registry;
+    registry.register::<segment_bed::SegmentBed>();
 }
 
 /// A registry with every built-in stage.

@@ -1,0 +1,425 @@
+//! Fits used by `bed_corners`: a plane fit that models the scanner's noise along the beams,
+//! and a robust estimate of a board's top edge.
+//!
+//! **Why not plain TLS.** A LiDAR point is `p = o + (range + e) d` with the error `e` along the
+//! beam `d`, not isotropic. Total least squares minimises orthogonal distances, so it treats
+//! the noise as if it were isotropic; on a wall seen obliquely the beams cross the wall at
+//! different angles across it, the orthogonal spread grows with `|n . d|`, and the fitted
+//! normal tilts toward the beams (a ~1 mm change of a heavy bed's length). Here the residual
+//! is measured along the beam, `e_i = (n . p_i - c) / (n . d_i)` (the range error that puts
+//! the point on the plane), which is the maximum-likelihood fit for Gaussian range noise,
+//! solved by Gauss-Newton from the TLS start. Its covariance gives the plane's 1-sigma.
+
+use bedscan_pipeline::geom::fit_plane;
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+/// A plane fitted along the beams, with its uncertainty.
+#[derive(Clone, Debug)]
+pub struct RayPlane {
+    /// Unit normal (orientation as chosen by the caller's `orient`).
+    pub normal: Vector3<f64>,
+    /// `normal . p = offset` on the plane (metres).
+    pub offset: f64,
+    /// Two unit vectors spanning the plane; `covariance` is expressed with them.
+    pub tangent: [Vector3<f64>; 2],
+    /// Covariance of (rotation of the normal toward `tangent[0]`, toward `tangent[1]`
+    /// (radians), offset (metres)).
+    pub covariance: Matrix3<f64>,
+    /// Points used in the final fit (after trimming outliers).
+    pub used: usize,
+    /// RMS of the range residuals along the beams (metres): the scanner's noise estimate.
+    pub sigma_range_m: f64,
+    /// RMS of the orthogonal distances (metres).
+    pub rms_m: f64,
+    /// Standard deviations of the points along the plane's two main in-plane axes, metres
+    /// (how wide and long the surface is; small = too thin to define a plane).
+    pub spread_m: [f64; 2],
+}
+
+impl RayPlane {
+    /// The plane moved by a tangent perturbation `delta` = (rot0, rot1, offset).
+    pub fn perturbed(&self, delta: &Vector3<f64>) -> (Vector3<f64>, f64) {
+        let n = (self.normal + self.tangent[0] * delta[0] + self.tangent[1] * delta[1]).normalize();
+        (n, self.offset + delta[2])
+    }
+
+    pub fn distance(&self, p: &Vector3<f64>) -> f64 {
+        self.normal.dot(p) - self.offset
+    }
+}
+
+/// How a plane is fitted.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FitModel {
+    /// Residuals along the beams from `sensor` (the scanner's noise model).
+    Rays { sensor: [f64; 3] },
+    /// Orthogonal residuals (when the beam geometry is unknown).
+    Tls,
+}
+
+/// Fits a plane to `points`. `orient` is a direction the normal should point along
+/// (`normal . orient >= 0`). Outliers beyond `trim_sigma` robust sigmas are dropped once and
+/// the plane refitted. Returns `None` when fewer than 3 points or a degenerate set remain.
+pub fn fit_plane_model(
+    points: &[Vector3<f64>],
+    model: FitModel,
+    orient: Vector3<f64>,
+    trim_sigma: f64,
+) -> Option<RayPlane> {
+    let (mut normal, mut offset) = solve(points, model, orient)?;
+    let mut kept = points.to_vec();
+    // Two trimming passes with a robust (MAD) scale: dust and stray points of a neighbouring
+    // surface that slipped into the label must not pull the plane.
+    for _ in 0..2 {
+        let residuals: Vec<f64> = points.par_iter().map(|p| residual(&normal, offset, p, model)).collect();
+        let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
+        let limit = trim_sigma * 1.4826 * median(&mut abs).max(1e-6);
+        let next: Vec<Vector3<f64>> =
+            points.iter().zip(&residuals).filter(|(_, r)| r.abs() <= limit).map(|(p, _)| *p).collect();
+        if next.len() == kept.len() {
+            break;
+        }
+        kept = next;
+        (normal, offset) = solve(&kept, model, orient)?;
+    }
+    finish(&kept, model, normal, offset)
+}
+
+fn beam(p: &Vector3<f64>, model: FitModel) -> Option<Vector3<f64>> {
+    match model {
+        FitModel::Rays { sensor } => (p - Vector3::from(sensor)).try_normalize(1e-9),
+        FitModel::Tls => None,
+    }
+}
+
+/// Residual of `p`: along its beam for the ray model, orthogonal for TLS.
+fn residual(n: &Vector3<f64>, c: f64, p: &Vector3<f64>, model: FitModel) -> f64 {
+    let ortho = n.dot(p) - c;
+    match beam(p, model) {
+        // Beams that graze the plane say little about it; clamp so one cannot dominate.
+        Some(d) => ortho / clamp_cos(n.dot(&d)),
+        None => ortho,
+    }
+}
+
+const MIN_COS: f64 = 0.05;
+
+fn clamp_cos(cos: f64) -> f64 {
+    if cos.abs() < MIN_COS {
+        MIN_COS.copysign(cos)
+    } else {
+        cos
+    }
+}
+
+fn tangent_basis(n: &Vector3<f64>) -> [Vector3<f64>; 2] {
+    let helper = if n.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let t0 = n.cross(&helper).normalize();
+    [t0, n.cross(&t0)]
+}
+
+fn oriented(n: Vector3<f64>, c: f64, orient: &Vector3<f64>) -> (Vector3<f64>, f64) {
+    if n.dot(orient) < 0.0 {
+        (-n, -c)
+    } else {
+        (n, c)
+    }
+}
+
+/// Normal equations (J^T J, J^T r, sum r^2) of the ray residuals at plane (n, c).
+fn normal_equations(
+    points: &[Vector3<f64>],
+    n: &Vector3<f64>,
+    c: f64,
+    basis: &[Vector3<f64>; 2],
+    model: FitModel,
+) -> (Matrix3<f64>, Vector3<f64>, f64) {
+    points
+        .par_iter()
+        .fold(
+            || (Matrix3::zeros(), Vector3::zeros(), 0.0),
+            |(mut jtj, mut jtr, mut ss), p| {
+                let d = beam(p, model).unwrap_or(*n);
+                let cos = clamp_cos(n.dot(&d));
+                let ortho = n.dot(p) - c;
+                let r = ortho / cos;
+                // d r / d n = p / cos - ortho d / cos^2, along each tangent direction.
+                let dn = p / cos - d * (ortho / (cos * cos));
+                let j = Vector3::new(dn.dot(&basis[0]), dn.dot(&basis[1]), -1.0 / cos);
+                jtj += j * j.transpose();
+                jtr += j * r;
+                ss += r * r;
+                (jtj, jtr, ss)
+            },
+        )
+        .reduce(
+            || (Matrix3::zeros(), Vector3::zeros(), 0.0),
+            |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2),
+        )
+}
+
+fn solve(points: &[Vector3<f64>], model: FitModel, orient: Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
+    let tls = fit_plane(points.iter().copied())?;
+    let (mut n, mut c) = oriented(tls.normal, tls.offset, &orient);
+    if model == FitModel::Tls {
+        return Some((n, c));
+    }
+    // Gauss-Newton from the TLS plane; the problem is nearly linear, a few steps converge.
+    for _ in 0..8 {
+        let basis = tangent_basis(&n);
+        let (jtj, jtr, _) = normal_equations(points, &n, c, &basis, model);
+        let step = jtj.try_inverse()? * (-jtr);
+        n = (n + basis[0] * step[0] + basis[1] * step[1]).normalize();
+        c += step[2];
+        if step[0].abs() < 1e-12 && step[1].abs() < 1e-12 && step[2].abs() < 1e-10 {
+            break;
+        }
+    }
+    Some(oriented(n, c, &orient))
+}
+
+fn finish(points: &[Vector3<f64>], model: FitModel, normal: Vector3<f64>, offset: f64) -> Option<RayPlane> {
+    let m = points.len();
+    if m < 4 {
+        return None;
+    }
+    let tangent = tangent_basis(&normal);
+    let (jtj, _, ss) = normal_equations(points, &normal, offset, &tangent, model);
+    let sigma2 = ss / (m - 3) as f64;
+    let covariance = jtj.try_inverse()? * sigma2;
+    let rms_m = (points.iter().map(|p| (normal.dot(p) - offset).powi(2)).sum::<f64>() / m as f64).sqrt();
+    let tls = fit_plane(points.iter().copied())?;
+    Some(RayPlane {
+        normal,
+        offset,
+        tangent,
+        covariance,
+        used: m,
+        sigma_range_m: sigma2.sqrt(),
+        rms_m,
+        spread_m: [tls.eigenvalues[2].max(0.0).sqrt(), tls.eigenvalues[1].max(0.0).sqrt()],
+    })
+}
+
+/// Median of `values` (reorders them); 0 for an empty slice.
+pub fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mid = values.len() / 2;
+    let (_, m, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
+    let upper = *m;
+    if values.len() % 2 == 1 {
+        upper
+    } else {
+        let lower = values[..mid].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lower + upper)
+    }
+}
+
+/// The top edge of a board: height above the floor and approximate 1-sigma (metres).
+#[derive(Clone, Debug)]
+pub struct TopEdge {
+    pub height_m: f64,
+    pub sigma_m: f64,
+    /// Beams that took part in the fit.
+    pub beams: usize,
+}
+
+/// What [`top_edge`] needs to know about one board.
+pub struct BoardGeometry {
+    pub sensor: Vector3<f64>,
+    /// Inner face: unit normal pointing out of the bed, `face_normal . p = face_offset`.
+    pub face_normal: Vector3<f64>,
+    pub face_offset: f64,
+    /// Floor: unit normal pointing up, `floor_normal . p = floor_offset`.
+    pub floor_normal: Vector3<f64>,
+    pub floor_offset: f64,
+    /// Unit direction along the board and the span (min, max) of the board's interior part
+    /// along it (corners excluded).
+    pub along: Vector3<f64>,
+    pub span: [f64; 2],
+    /// Thickest board top considered (metres).
+    pub max_thickness_m: f64,
+    /// Range noise (metres), from the face fit.
+    pub sigma_range_m: f64,
+}
+
+/// Robust top edge of a board from the beams near it.
+///
+/// Heights alone cannot separate the edge from the board's top strip (a strip of mass M at
+/// height T looks, to first order, like a face reaching T + M / density), and their maximum
+/// moves with the noise. But only the *range* is noisy: each beam's direction is exact, so the
+/// height `h_f` where a beam crosses the inner face plane is noise-free. For an edge at `T`
+/// a beam with `h_f < T` must return the face range; one with `h_f > T` must pass over the
+/// face and either land on the top strip (the plane `T` above the floor, within
+/// `max_thickness_m` outside the face) or go on beyond the board. The edge is the `T` that
+/// minimises the truncated squared range misfit of every beam crossing the face plane near the
+/// top (a grid search then a finer one), so every beam counts, dust and all, and nothing
+/// depends on the point density.
+pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
+    struct Beam {
+        range: f64,
+        face_range: f64,
+        h_face: f64,
+        dir: Vector3<f64>,
+    }
+    let up_s = g.floor_normal.dot(&g.sensor) - g.floor_offset;
+    let beams: Vec<Beam> = points
+        .par_iter()
+        .filter_map(|p| {
+            let v = p - g.sensor;
+            let range = v.norm();
+            let dir = v / range;
+            let cos = g.face_normal.dot(&dir);
+            // Beams from the bed's side travel outward through the inner face.
+            if cos < 0.05 {
+                return None;
+            }
+            let face_range = (g.face_offset - g.face_normal.dot(&g.sensor)) / cos;
+            let q = g.sensor + dir * face_range;
+            let a = g.along.dot(&q);
+            (face_range > 0.0 && a >= g.span[0] && a <= g.span[1]).then(|| Beam {
+                range,
+                face_range,
+                h_face: up_s + g.floor_normal.dot(&dir) * face_range,
+                dir,
+            })
+        })
+        .collect();
+    // Only the beams hitting the face, and the face's top part, inform the edge.
+    let mut on_face: Vec<f64> = beams
+        .iter()
+        .filter(|b| (b.range - b.face_range).abs() < 3.0 * g.sigma_range_m && b.h_face > 0.0)
+        .map(|b| b.h_face)
+        .collect();
+    if on_face.len() < 20 {
+        return None;
+    }
+    on_face.sort_by(f64::total_cmp);
+    let guess = on_face[((on_face.len() - 1) as f64 * 0.98) as usize];
+    let cap = 3.0 * g.sigma_range_m;
+    let near: Vec<&Beam> = beams.iter().filter(|b| (b.h_face - guess).abs() < 0.25).collect();
+    let cost = |t: f64| -> f64 {
+        near.iter()
+            .map(|b| {
+                if b.h_face < t {
+                    let r = b.range - b.face_range;
+                    (r * r).min(cap * cap)
+                } else {
+                    // Over the face: the top strip at height t, if the beam reaches it within
+                    // the board's thickness, else anywhere beyond the face.
+                    let down = -g.floor_normal.dot(&b.dir);
+                    let strip = if down > 1e-6 { b.face_range + (b.h_face - t) / down } else { f64::INFINITY };
+                    let out = g.face_normal.dot(&(g.sensor + b.dir * strip)) - g.face_offset;
+                    if out <= g.max_thickness_m && (b.range - strip).abs() < cap {
+                        (b.range - strip).powi(2)
+                    } else if b.range > b.face_range + cap {
+                        0.0
+                    } else {
+                        cap * cap
+                    }
+                }
+            })
+            .sum()
+    };
+    let search = |lo: f64, hi: f64, step: f64| -> f64 {
+        let n = ((hi - lo) / step).round() as usize;
+        (0..=n)
+            .into_par_iter()
+            .map(|i| lo + i as f64 * step)
+            .map(|t| (cost(t), t))
+            .reduce(|| (f64::INFINITY, 0.0), |a, b| if b.0 < a.0 { b } else { a })
+            .1
+    };
+    let coarse = search(guess - 0.1, guess + 0.1, 0.002);
+    let t = search(coarse - 0.003, coarse + 0.003, 0.0002);
+    // 1-sigma from the beams that pin the edge: those crossing the face within the noise
+    // footprint of it (a documented approximation, not a full likelihood curvature).
+    let pinning = near.iter().filter(|b| (b.h_face - t).abs() < 0.02).count().max(1);
+    let spacing = 0.04 / pinning as f64;
+    Some(TopEdge { height_m: t, sigma_m: spacing.max(0.0005), beams: near.len() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    /// A board x = 2 (normal +x), 2 m long and 0.8 m high, seen from above and aside with
+    /// 12 mm noise along the beams. The beams cross it at very different angles from its
+    /// bottom to its top, which is what tilts a TLS fit about the board's long axis.
+    fn oblique_wall(seed: u64) -> Vec<Vector3<f64>> {
+        let sensor = Vector3::new(0.0, 0.0, 3.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0, 0.012).unwrap();
+        (0..8000)
+            .map(|_| {
+                let target = Vector3::new(2.0, rng.random_range(1.0..3.0), rng.random_range(0.0..0.8));
+                let d = (target - sensor).normalize();
+                target + d * noise.sample(&mut rng)
+            })
+            .collect()
+    }
+
+    /// Where the fitted plane meets the floor line z = 0 at y = 2 (true: x = 2): the
+    /// quantity a bed corner, and so the length, inherits.
+    fn bottom_x(fit: &RayPlane) -> f64 {
+        (fit.offset - fit.normal.y * 2.0) / fit.normal.x
+    }
+
+    #[test]
+    fn ray_fit_removes_the_tilt_tls_has_on_an_oblique_wall() {
+        let sensor = [0.0, 0.0, 3.0];
+        let (mut tls_bias, mut ray_bias) = (0.0, 0.0);
+        let runs = 24;
+        for seed in 0..runs {
+            let pts = oblique_wall(seed);
+            let tls = fit_plane_model(&pts, FitModel::Tls, Vector3::x(), 4.0).unwrap();
+            let ray = fit_plane_model(&pts, FitModel::Rays { sensor }, Vector3::x(), 4.0).unwrap();
+            tls_bias += (bottom_x(&tls) - 2.0) / runs as f64;
+            ray_bias += (bottom_x(&ray) - 2.0) / runs as f64;
+            assert!((ray.sigma_range_m - 0.012).abs() < 0.001, "range sigma {}", ray.sigma_range_m);
+        }
+        // Expected TLS bias: sigma^2 E[(n.d)(z.d)] / var(z) * 0.4 m, about 0.4 mm; the
+        // standard error of each mean here is about 0.06 mm.
+        assert!(ray_bias.abs() < 0.0002, "ray bias {ray_bias}");
+        assert!(tls_bias.abs() > 0.0002 && tls_bias.abs() > 2.0 * ray_bias.abs(), "tls bias {tls_bias}, ray bias {ray_bias}");
+    }
+
+    #[test]
+    fn ray_fit_covariance_matches_the_scatter_over_seeds() {
+        let sensor = [0.0, 0.0, 3.0];
+        let fits: Vec<RayPlane> = (100..130)
+            .map(|s| fit_plane_model(&oblique_wall(s), FitModel::Rays { sensor }, Vector3::x(), 4.0).unwrap())
+            .collect();
+        let mean = fits.iter().map(|f| f.offset).sum::<f64>() / fits.len() as f64;
+        let spread = (fits.iter().map(|f| (f.offset - mean).powi(2)).sum::<f64>() / (fits.len() - 1) as f64).sqrt();
+        let predicted = fits[0].covariance[(2, 2)].sqrt();
+        // 30 samples: the empirical sigma is within about 25% of the truth.
+        assert!(spread / predicted > 0.6 && spread / predicted < 1.5, "spread {spread} predicted {predicted}");
+    }
+
+    #[test]
+    fn trimming_ignores_dust_in_the_label() {
+        let sensor = [0.0, 0.0, 3.0];
+        let mut pts = oblique_wall(7);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        for _ in 0..120 {
+            pts.push(Vector3::new(rng.random_range(1.5..1.95), rng.random_range(1.0..3.0), rng.random_range(0.0..0.8)));
+        }
+        let fit = fit_plane_model(&pts, FitModel::Rays { sensor }, Vector3::x(), 3.5).unwrap();
+        assert!((fit.offset - 2.0).abs() < 0.002, "offset {}", fit.offset);
+        assert!(fit.used < pts.len());
+    }
+
+    #[test]
+    fn median_of_even_and_odd_sets() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert_eq!(median(&mut []), 0.0);
+    }
+}
