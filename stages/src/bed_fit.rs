@@ -72,11 +72,18 @@ pub fn fit_plane_model(
     // Two trimming passes with a robust (MAD) scale: dust and stray points of a neighbouring
     // surface that slipped into the label must not pull the plane.
     for _ in 0..2 {
-        let residuals: Vec<f64> = points.par_iter().map(|p| residual(&normal, offset, p, model)).collect();
+        let residuals: Vec<f64> = points
+            .par_iter()
+            .map(|p| residual(&normal, offset, p, model))
+            .collect();
         let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
         let limit = trim_sigma * 1.4826 * median(&mut abs).max(1e-6);
-        let next: Vec<Vector3<f64>> =
-            points.iter().zip(&residuals).filter(|(_, r)| r.abs() <= limit).map(|(p, _)| *p).collect();
+        let next: Vec<Vector3<f64>> = points
+            .iter()
+            .zip(&residuals)
+            .filter(|(_, r)| r.abs() <= limit)
+            .map(|(p, _)| *p)
+            .collect();
         if next.len() == kept.len() {
             break;
         }
@@ -114,7 +121,11 @@ fn clamp_cos(cos: f64) -> f64 {
 }
 
 fn tangent_basis(n: &Vector3<f64>) -> [Vector3<f64>; 2] {
-    let helper = if n.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let helper = if n.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
     let t0 = n.cross(&helper).normalize();
     [t0, n.cross(&t0)]
 }
@@ -159,7 +170,11 @@ fn normal_equations(
         )
 }
 
-fn solve(points: &[Vector3<f64>], model: FitModel, orient: Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
+fn solve(
+    points: &[Vector3<f64>],
+    model: FitModel,
+    orient: Vector3<f64>,
+) -> Option<(Vector3<f64>, f64)> {
     let tls = fit_plane(points.iter().copied())?;
     let (mut n, mut c) = oriented(tls.normal, tls.offset, &orient);
     if model == FitModel::Tls {
@@ -179,7 +194,12 @@ fn solve(points: &[Vector3<f64>], model: FitModel, orient: Vector3<f64>) -> Opti
     Some(oriented(n, c, &orient))
 }
 
-fn finish(points: &[Vector3<f64>], model: FitModel, normal: Vector3<f64>, offset: f64) -> Option<RayPlane> {
+fn finish(
+    points: &[Vector3<f64>],
+    model: FitModel,
+    normal: Vector3<f64>,
+    offset: f64,
+) -> Option<RayPlane> {
     let m = points.len();
     if m < 4 {
         return None;
@@ -188,7 +208,12 @@ fn finish(points: &[Vector3<f64>], model: FitModel, normal: Vector3<f64>, offset
     let (jtj, _, ss) = normal_equations(points, &normal, offset, &tangent, model);
     let sigma2 = ss / (m - 3) as f64;
     let covariance = jtj.try_inverse()? * sigma2;
-    let rms_m = (points.iter().map(|p| (normal.dot(p) - offset).powi(2)).sum::<f64>() / m as f64).sqrt();
+    let rms_m = (points
+        .iter()
+        .map(|p| (normal.dot(p) - offset).powi(2))
+        .sum::<f64>()
+        / m as f64)
+        .sqrt();
     let tls = fit_plane(points.iter().copied())?;
     Some(RayPlane {
         normal,
@@ -198,7 +223,10 @@ fn finish(points: &[Vector3<f64>], model: FitModel, normal: Vector3<f64>, offset
         used: m,
         sigma_range_m: sigma2.sqrt(),
         rms_m,
-        spread_m: [tls.eigenvalues[2].max(0.0).sqrt(), tls.eigenvalues[1].max(0.0).sqrt()],
+        spread_m: [
+            tls.eigenvalues[2].max(0.0).sqrt(),
+            tls.eigenvalues[1].max(0.0).sqrt(),
+        ],
     })
 }
 
@@ -213,7 +241,10 @@ pub fn median(values: &mut [f64]) -> f64 {
     if values.len() % 2 == 1 {
         upper
     } else {
-        let lower = values[..mid].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let lower = values[..mid]
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
         0.5 * (lower + upper)
     }
 }
@@ -300,7 +331,10 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
     on_face.sort_by(f64::total_cmp);
     let guess = on_face[((on_face.len() - 1) as f64 * 0.98) as usize];
     let cap = 3.0 * g.sigma_range_m;
-    let near: Vec<&Beam> = beams.iter().filter(|b| (b.h_face - guess).abs() < 0.25).collect();
+    let near: Vec<&Beam> = beams
+        .iter()
+        .filter(|b| (b.h_face - guess).abs() < 0.25)
+        .collect();
     let cost = |t: f64| -> f64 {
         near.iter()
             .map(|b| {
@@ -311,7 +345,11 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
                     // Over the face: the top strip at height t, if the beam reaches it within
                     // the board's thickness, else anywhere beyond the face.
                     let down = -g.floor_normal.dot(&b.dir);
-                    let strip = if down > 1e-6 { b.face_range + (b.h_face - t) / down } else { f64::INFINITY };
+                    let strip = if down > 1e-6 {
+                        b.face_range + (b.h_face - t) / down
+                    } else {
+                        f64::INFINITY
+                    };
                     let out = g.face_normal.dot(&(g.sensor + b.dir * strip)) - g.face_offset;
                     if out <= g.max_thickness_m && (b.range - strip).abs() < cap {
                         (b.range - strip).powi(2)
@@ -330,16 +368,27 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
             .into_par_iter()
             .map(|i| lo + i as f64 * step)
             .map(|t| (cost(t), t))
-            .reduce(|| (f64::INFINITY, 0.0), |a, b| if b.0 < a.0 { b } else { a })
+            .reduce(
+                || (f64::INFINITY, 0.0),
+                |a, b| if b.0 < a.0 { b } else { a },
+            )
             .1
     };
     let coarse = search(guess - 0.1, guess + 0.1, 0.002);
     let t = search(coarse - 0.003, coarse + 0.003, 0.0002);
     // 1-sigma from the beams that pin the edge: those crossing the face within the noise
     // footprint of it (a documented approximation, not a full likelihood curvature).
-    let pinning = near.iter().filter(|b| (b.h_face - t).abs() < 0.02).count().max(1);
+    let pinning = near
+        .iter()
+        .filter(|b| (b.h_face - t).abs() < 0.02)
+        .count()
+        .max(1);
     let spacing = 0.04 / pinning as f64;
-    Some(TopEdge { height_m: t, sigma_m: spacing.max(0.0005), beams: near.len() })
+    Some(TopEdge {
+        height_m: t,
+        sigma_m: spacing.max(0.0005),
+        beams: near.len(),
+    })
 }
 
 #[cfg(test)]
@@ -358,7 +407,8 @@ mod tests {
         let noise = Normal::new(0.0, 0.012).unwrap();
         (0..8000)
             .map(|_| {
-                let target = Vector3::new(2.0, rng.random_range(1.0..3.0), rng.random_range(0.0..0.8));
+                let target =
+                    Vector3::new(2.0, rng.random_range(1.0..3.0), rng.random_range(0.0..0.8));
                 let d = (target - sensor).normalize();
                 target + d * noise.sample(&mut rng)
             })
@@ -382,25 +432,45 @@ mod tests {
             let ray = fit_plane_model(&pts, FitModel::Rays { sensor }, Vector3::x(), 4.0).unwrap();
             tls_bias += (bottom_x(&tls) - 2.0) / runs as f64;
             ray_bias += (bottom_x(&ray) - 2.0) / runs as f64;
-            assert!((ray.sigma_range_m - 0.012).abs() < 0.001, "range sigma {}", ray.sigma_range_m);
+            assert!(
+                (ray.sigma_range_m - 0.012).abs() < 0.001,
+                "range sigma {}",
+                ray.sigma_range_m
+            );
         }
         // Expected TLS bias: sigma^2 E[(n.d)(z.d)] / var(z) * 0.4 m, about 0.4 mm; the
         // standard error of each mean here is about 0.06 mm.
         assert!(ray_bias.abs() < 0.0002, "ray bias {ray_bias}");
-        assert!(tls_bias.abs() > 0.0002 && tls_bias.abs() > 2.0 * ray_bias.abs(), "tls bias {tls_bias}, ray bias {ray_bias}");
+        assert!(
+            tls_bias.abs() > 0.0002 && tls_bias.abs() > 2.0 * ray_bias.abs(),
+            "tls bias {tls_bias}, ray bias {ray_bias}"
+        );
     }
 
     #[test]
     fn ray_fit_covariance_matches_the_scatter_over_seeds() {
         let sensor = [0.0, 0.0, 3.0];
         let fits: Vec<RayPlane> = (100..130)
-            .map(|s| fit_plane_model(&oblique_wall(s), FitModel::Rays { sensor }, Vector3::x(), 4.0).unwrap())
+            .map(|s| {
+                fit_plane_model(
+                    &oblique_wall(s),
+                    FitModel::Rays { sensor },
+                    Vector3::x(),
+                    4.0,
+                )
+                .unwrap()
+            })
             .collect();
         let mean = fits.iter().map(|f| f.offset).sum::<f64>() / fits.len() as f64;
-        let spread = (fits.iter().map(|f| (f.offset - mean).powi(2)).sum::<f64>() / (fits.len() - 1) as f64).sqrt();
+        let spread = (fits.iter().map(|f| (f.offset - mean).powi(2)).sum::<f64>()
+            / (fits.len() - 1) as f64)
+            .sqrt();
         let predicted = fits[0].covariance[(2, 2)].sqrt();
         // 30 samples: the empirical sigma is within about 25% of the truth.
-        assert!(spread / predicted > 0.6 && spread / predicted < 1.5, "spread {spread} predicted {predicted}");
+        assert!(
+            spread / predicted > 0.6 && spread / predicted < 1.5,
+            "spread {spread} predicted {predicted}"
+        );
     }
 
     #[test]
@@ -409,7 +479,11 @@ mod tests {
         let mut pts = oblique_wall(7);
         let mut rng = ChaCha8Rng::seed_from_u64(8);
         for _ in 0..120 {
-            pts.push(Vector3::new(rng.random_range(1.5..1.95), rng.random_range(1.0..3.0), rng.random_range(0.0..0.8)));
+            pts.push(Vector3::new(
+                rng.random_range(1.5..1.95),
+                rng.random_range(1.0..3.0),
+                rng.random_range(0.0..0.8),
+            ));
         }
         let fit = fit_plane_model(&pts, FitModel::Rays { sensor }, Vector3::x(), 3.5).unwrap();
         assert!((fit.offset - 2.0).abs() < 0.002, "offset {}", fit.offset);

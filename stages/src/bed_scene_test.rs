@@ -45,7 +45,10 @@ struct Aabb {
 
 impl Aabb {
     fn new(min: [f64; 3], max: [f64; 3]) -> Self {
-        Aabb { min: min.into(), max: max.into() }
+        Aabb {
+            min: min.into(),
+            max: max.into(),
+        }
     }
     /// Slab test: distance along the ray to the entry point.
     fn hit(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<f64> {
@@ -68,7 +71,13 @@ impl Aabb {
 /// Local frame: u forward (toward the cab), v left, z up; origin at the inner floor centre on
 /// the ground.
 fn boxes(t: &TruckSpec, occluder: &Option<([f64; 3], [f64; 3])>) -> Vec<Aabb> {
-    let (hl, hw, th, f, top) = (t.length / 2.0, t.width / 2.0, t.thickness, t.floor, t.floor + t.board);
+    let (hl, hw, th, f, top) = (
+        t.length / 2.0,
+        t.width / 2.0,
+        t.thickness,
+        t.floor,
+        t.floor + t.board,
+    );
     let mut b = vec![
         Aabb::new([-hl - th, hw, f], [hl + th, hw + th, top]),
         Aabb::new([-hl - th, -hw - th, f], [hl + th, -hw, top]),
@@ -77,13 +86,22 @@ fn boxes(t: &TruckSpec, occluder: &Option<([f64; 3], [f64; 3])>) -> Vec<Aabb> {
     ];
     if f > 0.0 {
         let gap = 0.25;
-        b.push(Aabb::new([-hl - th, -hw - th, f - 0.12], [hl + th, hw + th, f]));
-        b.push(Aabb::new([hl + th + gap, -hw, 0.6], [hl + th + gap + 1.9, hw, top + 0.9]));
+        b.push(Aabb::new(
+            [-hl - th, -hw - th, f - 0.12],
+            [hl + th, hw + th, f],
+        ));
+        b.push(Aabb::new(
+            [hl + th + gap, -hw, 0.6],
+            [hl + th + gap + 1.9, hw, top + 0.9],
+        ));
         b.push(Aabb::new([-hl, -0.45, 0.45], [hl + 2.0, 0.45, f - 0.12]));
         for &u in &[-hl + 0.8, hl - 0.5, hl + th + gap + 1.0] {
             for &side in &[-1.0, 1.0] {
                 let v0 = side * (hw - 0.1);
-                b.push(Aabb::new([u - 0.5, v0.min(v0 - side * 0.35), 0.0], [u + 0.5, v0.max(v0 - side * 0.35), 1.0]));
+                b.push(Aabb::new(
+                    [u - 0.5, v0.min(v0 - side * 0.35), 0.0],
+                    [u + 0.5, v0.max(v0 - side * 0.35), 1.0],
+                ));
             }
         }
     }
@@ -97,7 +115,11 @@ fn boxes(t: &TruckSpec, occluder: &Option<([f64; 3], [f64; 3])>) -> Vec<Aabb> {
 pub fn truth(t: &TruckSpec) -> BedFigures {
     let world = |u: f64, v: f64| {
         let p = local_to_world(t) * Vector3::new(u, v, 0.0);
-        [(p.x + t.centre[0]) * 1000.0, (p.y + t.centre[1]) * 1000.0, t.floor * 1000.0]
+        [
+            (p.x + t.centre[0]) * 1000.0,
+            (p.y + t.centre[1]) * 1000.0,
+            t.floor * 1000.0,
+        ]
     };
     let (hl, hw) = (t.length / 2.0, t.width / 2.0);
     BedFigures {
@@ -131,7 +153,8 @@ pub fn scan(t: &TruckSpec, s: &ScanSpec) -> PointCloud {
     let pts: Vec<Vector3<f64>> = (0..n_az)
         .into_par_iter()
         .flat_map_iter(|ia| {
-            let mut rng = ChaCha8Rng::seed_from_u64(s.seed.wrapping_mul(1_000_003).wrapping_add(ia as u64));
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(s.seed.wrapping_mul(1_000_003).wrapping_add(ia as u64));
             let noise = Normal::new(0.0, s.sigma.max(1e-12)).unwrap();
             let bx = &bx;
             (0..n_el).filter_map(move |ie| {
@@ -139,7 +162,11 @@ pub fn scan(t: &TruckSpec, s: &ScanSpec) -> PointCloud {
                 let el = (-88.0 + ie as f64 * s.step_deg).to_radians();
                 let d_world = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
                 let d = inv * d_world;
-                let mut best = if d.z < 0.0 { -o_local.z / d.z } else { f64::INFINITY };
+                let mut best = if d.z < 0.0 {
+                    -o_local.z / d.z
+                } else {
+                    f64::INFINITY
+                };
                 for b in bx {
                     if let Some(h) = b.hit(&o_local, &d) {
                         best = best.min(h);
@@ -199,5 +226,12 @@ pub fn foam(yaw_deg: f64) -> TruckSpec {
 }
 
 pub fn scan_spec(sensor: [f64; 3], seed: u64) -> ScanSpec {
-    ScanSpec { sensor, step_deg: 0.3, sigma: 0.012, dust: 0.01, seed, occluder: None }
+    ScanSpec {
+        sensor,
+        step_deg: 0.3,
+        sigma: 0.012,
+        dust: 0.01,
+        seed,
+        occluder: None,
+    }
 }

@@ -4,6 +4,7 @@
 
 use bedscan_pipeline::Registry;
 
+pub mod bed_corners;
 pub mod bed_fit;
 #[cfg(test)]
 pub(crate) mod bed_scene_test;
@@ -11,6 +12,7 @@ pub mod segment_bed;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
+    registry.register::<bed_corners::BedCorners>();
     registry.register::<segment_bed::SegmentBed>();
 }
 

@@ -19,7 +19,9 @@
 
 use bedscan_pipeline::geom::fit_plane;
 use bedscan_pipeline::labels;
-use bedscan_pipeline::{BuildContext, Input, Need, Output, PortType, Ports, RunContext, Stage, StageError};
+use bedscan_pipeline::{
+    BuildContext, Input, Need, Output, PortType, Ports, RunContext, Stage, StageError,
+};
 use nalgebra::{Vector2, Vector3};
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -143,10 +145,30 @@ struct Side {
 }
 
 const SIDES: [Side; 4] = [
-    Side { label: labels::WALL_FRONT, name: "front wall", axis: 0, outward: 1.0 },
-    Side { label: labels::WALL_REAR, name: "rear wall", axis: 0, outward: -1.0 },
-    Side { label: labels::WALL_LEFT, name: "left wall", axis: 1, outward: 1.0 },
-    Side { label: labels::WALL_RIGHT, name: "right wall", axis: 1, outward: -1.0 },
+    Side {
+        label: labels::WALL_FRONT,
+        name: "front wall",
+        axis: 0,
+        outward: 1.0,
+    },
+    Side {
+        label: labels::WALL_REAR,
+        name: "rear wall",
+        axis: 0,
+        outward: -1.0,
+    },
+    Side {
+        label: labels::WALL_LEFT,
+        name: "left wall",
+        axis: 1,
+        outward: 1.0,
+    },
+    Side {
+        label: labels::WALL_RIGHT,
+        name: "right wall",
+        axis: 1,
+        outward: -1.0,
+    },
 ];
 
 impl Stage for SegmentBed {
@@ -160,12 +182,18 @@ impl Stage for SegmentBed {
             if !(config.region_min[k] < config.region_max[k]) {
                 return Err(StageError::param(
                     "region_max",
-                    format!("must exceed region_min on every axis (axis {k}: {} vs {})", config.region_max[k], config.region_min[k]),
+                    format!(
+                        "must exceed region_min on every axis (axis {k}: {} vs {})",
+                        config.region_max[k], config.region_min[k]
+                    ),
                 ));
             }
         }
         if !(config.floor_height_m[0] < config.floor_height_m[1]) {
-            return Err(StageError::param("floor_height_m", "must be [min, max] with min < max"));
+            return Err(StageError::param(
+                "floor_height_m",
+                "must be [min, max] with min < max",
+            ));
         }
         let positive = [
             ("max_yaw_deg", config.max_yaw_deg),
@@ -179,7 +207,10 @@ impl Stage for SegmentBed {
         ];
         for (name, v) in positive {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(StageError::param(name, format!("must be a positive number, got {v}")));
+                return Err(StageError::param(
+                    name,
+                    format!("must be a positive number, got {v}"),
+                ));
             }
         }
         if !(config.max_yaw_deg < 45.0) {
@@ -192,7 +223,13 @@ impl Stage for SegmentBed {
     }
 
     fn ports(&self) -> Ports {
-        Ports::new(&[(PortType::Cloud, Need::One), (PortType::Planes, Need::Optional)], &[PortType::Cloud])
+        Ports::new(
+            &[
+                (PortType::Cloud, Need::One),
+                (PortType::Planes, Need::Optional),
+            ],
+            &[PortType::Cloud],
+        )
     }
 
     fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
@@ -204,7 +241,9 @@ impl Stage for SegmentBed {
 
 /// Index of the largest value (first on ties).
 fn argmax(v: &[f64]) -> usize {
-    v.iter().enumerate().fold(0, |best, (i, &x)| if x > v[best] { i } else { best })
+    v.iter()
+        .enumerate()
+        .fold(0, |best, (i, &x)| if x > v[best] { i } else { best })
 }
 
 fn histogram(values: impl Iterator<Item = f64>, lo: f64, bin: f64, n: usize) -> Vec<f64> {
@@ -220,7 +259,9 @@ fn histogram(values: impl Iterator<Item = f64>, lo: f64, bin: f64, n: usize) -> 
 
 fn smooth3(h: &[f64]) -> Vec<f64> {
     (0..h.len())
-        .map(|i| h[i] + if i > 0 { h[i - 1] } else { 0.0 } + if i + 1 < h.len() { h[i + 1] } else { 0.0 })
+        .map(|i| {
+            h[i] + if i > 0 { h[i - 1] } else { 0.0 } + if i + 1 < h.len() { h[i + 1] } else { 0.0 }
+        })
         .collect()
 }
 
@@ -230,11 +271,16 @@ fn percentile(values: &mut [f64], q: f64) -> f64 {
 }
 
 impl SegmentBed {
-    fn segment(&self, cloud: &bedscan_pipeline::PointCloud) -> Result<(Vec<u8>, serde_json::Value), StageError> {
+    fn segment(
+        &self,
+        cloud: &bedscan_pipeline::PointCloud,
+    ) -> Result<(Vec<u8>, serde_json::Value), StageError> {
         let c = &self.config;
         let n = cloud.len();
         if n == 0 {
-            return Err(StageError::input("the cloud is empty (did the crop keep nothing?)"));
+            return Err(StageError::input(
+                "the cloud is empty (did the crop keep nothing?)",
+            ));
         }
         let old = cloud.label.clone();
         let is_noise = |i: usize| old.as_ref().is_some_and(|l| l[i] == labels::NOISE);
@@ -242,7 +288,11 @@ impl SegmentBed {
             let p = [cloud.x[i] as f64, cloud.y[i] as f64, cloud.z[i] as f64];
             (0..3).all(|k| p[k] >= c.region_min[k] && p[k] <= c.region_max[k])
         };
-        let region: Vec<u32> = (0..n).into_par_iter().filter(|&i| !is_noise(i) && inside(i)).map(|i| i as u32).collect();
+        let region: Vec<u32> = (0..n)
+            .into_par_iter()
+            .filter(|&i| !is_noise(i) && inside(i))
+            .map(|i| i as u32)
+            .collect();
         if region.len() < 100 {
             return Err(StageError::failed(format!(
                 "segment_bed: only {} points inside the parking region {:?}..{:?} (options region_min/region_max): is the truck in the bay?",
@@ -255,7 +305,12 @@ impl SegmentBed {
         // 2. Ground.
         let bin = 0.01;
         let nb = (2.0 * c.ground_search_m / bin).ceil() as usize;
-        let hz = smooth3(&histogram(region.iter().map(|&i| cloud.z[i as usize] as f64), -c.ground_search_m, bin, nb));
+        let hz = smooth3(&histogram(
+            region.iter().map(|&i| cloud.z[i as usize] as f64),
+            -c.ground_search_m,
+            bin,
+            nb,
+        ));
         let z0 = -c.ground_search_m + (argmax(&hz) as f64 + 0.5) * bin;
         let ground_pts: Vec<Vector3<f64>> = region
             .iter()
@@ -352,7 +407,11 @@ impl SegmentBed {
                 let p = cloud.point(i);
                 let h = height(&p);
                 if !inside(i) {
-                    return if h.abs() < c.ground_tolerance_m { labels::GROUND } else { labels::OTHER };
+                    return if h.abs() < c.ground_tolerance_m {
+                        labels::GROUND
+                    } else {
+                        labels::OTHER
+                    };
                 }
                 let (u, v) = frame.uv(p.x, p.y);
                 let uv = [u, v];
@@ -363,13 +422,19 @@ impl SegmentBed {
                         let other = 1 - side.axis;
                         let along = uv[other];
                         let d = (uv[side.axis] - pos) * side.outward;
-                        if in_slab && d.abs() < tol && along > inner[other * 2] - tol && along < inner[other * 2 + 1] + tol
+                        if in_slab
+                            && d.abs() < tol
+                            && along > inner[other * 2] - tol
+                            && along < inner[other * 2 + 1] + tol
                         {
                             return side.label;
                         }
                     }
                 }
-                let within = u > inner[0] + tol && u < inner[1] - tol && v > inner[2] + tol && v < inner[3] - tol;
+                let within = u > inner[0] + tol
+                    && u < inner[1] - tol
+                    && v > inner[2] + tol
+                    && v < inner[3] - tol;
                 if within && dh.abs() < c.floor_tolerance_m {
                     return labels::BED_FLOOR;
                 }
@@ -411,7 +476,11 @@ impl SegmentBed {
     fn heading(&self, truck: &[(Vector3<f64>, f64)]) -> Result<BedFrame, StageError> {
         let c = &self.config;
         let stride = (truck.len() / 150_000).max(1);
-        let pts: Vec<Vector2<f64>> = truck.iter().step_by(stride).map(|(p, _)| Vector2::new(p.x, p.y)).collect();
+        let pts: Vec<Vector2<f64>> = truck
+            .iter()
+            .step_by(stride)
+            .map(|(p, _)| Vector2::new(p.x, p.y))
+            .collect();
         let centre = pts.iter().sum::<Vector2<f64>>() / pts.len() as f64;
         let base = match c.cab_toward {
             CabToward::MinusY => Vector2::new(0.0, -1.0),
@@ -447,19 +516,31 @@ impl SegmentBed {
                 .into_par_iter()
                 .map(|i| lo + i as f64 * step)
                 .map(|y| (sharpness(y), y))
-                .reduce(|| (f64::NEG_INFINITY, 0.0), |a, b| if b.0 > a.0 { b } else { a })
+                .reduce(
+                    || (f64::NEG_INFINITY, 0.0),
+                    |a, b| if b.0 > a.0 { b } else { a },
+                )
                 .1
         };
         let max = c.max_yaw_deg.to_radians();
         let coarse = best(-max, max, 0.25f64.to_radians());
-        let yaw = best(coarse - 0.3f64.to_radians(), coarse + 0.3f64.to_radians(), 0.02f64.to_radians());
+        let yaw = best(
+            coarse - 0.3f64.to_radians(),
+            coarse + 0.3f64.to_radians(),
+            0.02f64.to_radians(),
+        );
         let (s, co) = yaw.sin_cos();
         let mut forward = Vector2::new(co * base.x - s * base.y, s * base.x + co * base.y);
         if c.cab_toward == CabToward::Detect {
             // The cab is the truck's taller end.
             let mut ends = [Vec::new(), Vec::new()];
-            let us: Vec<f64> = truck.iter().map(|(p, _)| (Vector2::new(p.x, p.y) - centre).dot(&forward)).collect();
-            let (umin, umax) = us.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, &u| (a.0.min(u), a.1.max(u)));
+            let us: Vec<f64> = truck
+                .iter()
+                .map(|(p, _)| (Vector2::new(p.x, p.y) - centre).dot(&forward))
+                .collect();
+            let (umin, umax) = us.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, &u| {
+                (a.0.min(u), a.1.max(u))
+            });
             let cut = 0.2 * (umax - umin);
             for ((_, h), u) in truck.iter().zip(&us) {
                 if *u < umin + cut {
@@ -469,27 +550,46 @@ impl SegmentBed {
                 }
             }
             if ends[0].is_empty() || ends[1].is_empty() {
-                return Err(StageError::failed("segment_bed: cannot tell the cab's end (cab_toward: detect); set cab_toward"));
+                return Err(StageError::failed(
+                    "segment_bed: cannot tell the cab's end (cab_toward: detect); set cab_toward",
+                ));
             }
             let tall = |v: &mut Vec<f64>| percentile(v, 0.98);
             if tall(&mut ends[0]) > tall(&mut ends[1]) {
                 forward = -forward;
             }
         }
-        Ok(BedFrame { origin: centre, forward, left: Vector2::new(-forward.y, forward.x) })
+        Ok(BedFrame {
+            origin: centre,
+            forward,
+            left: Vector2::new(-forward.y, forward.x),
+        })
     }
 
     /// The inner face of one wall: the first dense vertical layer outward from the seed edge.
     /// Returns its position on the side's axis and the number of points in the layer.
-    fn find_wall(&self, local: &[(f64, f64, f64)], floor_h: f64, seed: &[f64; 4], side: &Side) -> Option<(f64, usize)> {
+    fn find_wall(
+        &self,
+        local: &[(f64, f64, f64)],
+        floor_h: f64,
+        seed: &[f64; 4],
+        side: &Side,
+    ) -> Option<(f64, usize)> {
         let c = &self.config;
         let edge = seed[side.axis * 2 + usize::from(side.outward > 0.0)];
         let other = 1 - side.axis;
         let (o0, o1) = (seed[other * 2], seed[other * 2 + 1]);
         let margin = (0.15 * (o1 - o0)).max(0.05);
         let inward = 0.3;
-        let slab = |h: f64| h - floor_h > c.floor_tolerance_m + 0.02 && h - floor_h < c.board_height_max_m;
-        let coord = |l: &(f64, f64, f64)| if side.axis == 0 { (l.0, l.1) } else { (l.1, l.0) };
+        let slab =
+            |h: f64| h - floor_h > c.floor_tolerance_m + 0.02 && h - floor_h < c.board_height_max_m;
+        let coord = |l: &(f64, f64, f64)| {
+            if side.axis == 0 {
+                (l.0, l.1)
+            } else {
+                (l.1, l.0)
+            }
+        };
         let bin = 0.01;
         let nb = ((inward + c.wall_search_m) / bin).ceil() as usize;
         let d_of = |a: f64| (a - edge) * side.outward;
@@ -538,18 +638,28 @@ impl SegmentBed {
 /// [u0, u1, v0, v1] of the 2..98 percentiles of a set of plan-view points.
 fn bounds_box(pts: &[(f64, f64)], q: f64) -> Result<[f64; 4], StageError> {
     if pts.len() < 50 {
-        return Err(StageError::failed("bed floor: too few points at board height to locate the bed"));
+        return Err(StageError::failed(
+            "bed floor: too few points at board height to locate the bed",
+        ));
     }
     let mut us: Vec<f64> = pts.iter().map(|p| p.0).collect();
     let mut vs: Vec<f64> = pts.iter().map(|p| p.1).collect();
-    Ok([percentile(&mut us, q), percentile(&mut us, 1.0 - q), percentile(&mut vs, q), percentile(&mut vs, 1.0 - q)])
+    Ok([
+        percentile(&mut us, q),
+        percentile(&mut us, 1.0 - q),
+        percentile(&mut vs, q),
+        percentile(&mut vs, 1.0 - q),
+    ])
 }
 
 /// Box of the largest 4-connected patch of occupied grid cells (cell size `cell`).
 fn largest_patch_box(pts: &[(f64, f64)], cell: f64) -> Result<[f64; 4], StageError> {
     use std::collections::HashMap;
     if pts.len() < 50 {
-        return Err(StageError::failed(format!("bed floor: only {} points at the floor's height", pts.len())));
+        return Err(StageError::failed(format!(
+            "bed floor: only {} points at the floor's height",
+            pts.len()
+        )));
     }
     let key = |p: &(f64, f64)| ((p.0 / cell).floor() as i64, (p.1 / cell).floor() as i64);
     let mut cells: HashMap<(i64, i64), usize> = HashMap::new();
@@ -577,8 +687,14 @@ fn largest_patch_box(pts: &[(f64, f64)], cell: f64) -> Result<[f64; 4], StageErr
         }
         sizes.push(size);
     }
-    let best = (0..sizes.len()).max_by_key(|&i| sizes[i]).ok_or_else(|| StageError::failed("bed floor: no patch found"))?;
-    let members: Vec<(f64, f64)> = pts.iter().filter(|p| component.get(&key(p)) == Some(&best)).copied().collect();
+    let best = (0..sizes.len())
+        .max_by_key(|&i| sizes[i])
+        .ok_or_else(|| StageError::failed("bed floor: no patch found"))?;
+    let members: Vec<(f64, f64)> = pts
+        .iter()
+        .filter(|p| component.get(&key(p)) == Some(&best))
+        .copied()
+        .collect();
     bounds_box(&members, 0.01)
 }
 
@@ -602,7 +718,11 @@ mod tests {
     }
 
     /// Share of the points labelled `label` that lie on the true surface.
-    fn purity(cloud: &PointCloud, label: u8, on_surface: impl Fn(&Vector3<f64>) -> bool) -> (usize, f64) {
+    fn purity(
+        cloud: &PointCloud,
+        label: u8,
+        on_surface: impl Fn(&Vector3<f64>) -> bool,
+    ) -> (usize, f64) {
         let l = cloud.label.as_ref().unwrap();
         let idx: Vec<usize> = (0..cloud.len()).filter(|&i| l[i] == label).collect();
         let good = idx.iter().filter(|&&i| on_surface(&cloud.point(i))).count();
@@ -622,19 +742,43 @@ mod tests {
         let (hl, hw) = (t.length / 2.0, t.width / 2.0);
         let tol = 0.06;
         let cases: [(u8, Box<dyn Fn(f64, f64) -> bool>); 5] = [
-            (labels::WALL_FRONT, Box::new(move |u, _| (u - hl).abs() < tol)),
-            (labels::WALL_REAR, Box::new(move |u, _| (u + hl).abs() < tol)),
-            (labels::WALL_LEFT, Box::new(move |_, v| (v - hw).abs() < tol)),
-            (labels::WALL_RIGHT, Box::new(move |_, v| (v + hw).abs() < tol)),
-            (labels::BED_FLOOR, Box::new(move |u, v| u.abs() < hl && v.abs() < hw)),
+            (
+                labels::WALL_FRONT,
+                Box::new(move |u, _| (u - hl).abs() < tol),
+            ),
+            (
+                labels::WALL_REAR,
+                Box::new(move |u, _| (u + hl).abs() < tol),
+            ),
+            (
+                labels::WALL_LEFT,
+                Box::new(move |_, v| (v - hw).abs() < tol),
+            ),
+            (
+                labels::WALL_RIGHT,
+                Box::new(move |_, v| (v + hw).abs() < tol),
+            ),
+            (
+                labels::BED_FLOOR,
+                Box::new(move |u, v| u.abs() < hl && v.abs() < hw),
+            ),
         ];
         for (label, on) in cases {
             let (count, share) = purity(cloud, label, |p| {
                 let (u, v, _) = local(t, p);
                 on(u, v)
             });
-            assert!(count > 300, "{}: {count} points", labels::name(label).unwrap());
-            assert!(share > 0.97, "{}: only {:.3} on the true surface", labels::name(label).unwrap(), share);
+            assert!(
+                count > 300,
+                "{}: {count} points",
+                labels::name(label).unwrap()
+            );
+            assert!(
+                share > 0.97,
+                "{}: only {:.3} on the true surface",
+                labels::name(label).unwrap(),
+                share
+            );
         }
     }
 
@@ -669,9 +813,12 @@ mod tests {
         config.region_max = [60.0, 60.0, 5.0];
         let err = run(config, cloud).unwrap_err().to_string();
         assert!(err.contains("parking region"), "{err}");
-        let err = run(config_heavy(), PointCloud::from_xyz(bedscan_pipeline::Frame::World, vec![], vec![], vec![]))
-            .unwrap_err()
-            .to_string();
+        let err = run(
+            config_heavy(),
+            PointCloud::from_xyz(bedscan_pipeline::Frame::World, vec![], vec![], vec![]),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("empty"), "{err}");
     }
 
@@ -679,14 +826,21 @@ mod tests {
     fn bad_options_name_the_option() {
         let mut c = config_heavy();
         c.region_max[1] = -10.0;
-        let err = SegmentBed::new(c, &BuildContext::default()).err().unwrap().to_string();
+        let err = SegmentBed::new(c, &BuildContext::default())
+            .err()
+            .unwrap()
+            .to_string();
         assert!(err.contains("region_max"), "{err}");
         let mut c = config_heavy();
         c.wall_tolerance_m = 0.0;
-        let err = SegmentBed::new(c, &BuildContext::default()).err().unwrap().to_string();
+        let err = SegmentBed::new(c, &BuildContext::default())
+            .err()
+            .unwrap()
+            .to_string();
         assert!(err.contains("wall_tolerance_m"), "{err}");
-        let bad: Result<SegmentBedConfig, _> =
-            serde_json::from_value(json!({"region_min": [0,0,0], "region_max": [1,1,1], "cab": "-y"}));
+        let bad: Result<SegmentBedConfig, _> = serde_json::from_value(
+            json!({"region_min": [0,0,0], "region_max": [1,1,1], "cab": "-y"}),
+        );
         assert!(bad.is_err());
     }
 }

@@ -1,0 +1,800 @@
+//! `bed_corners`: measures a labelled bed (frames.md "Truck bed measurement"): refits the
+//! floor and the four inner walls along the beams (`bed_fit`), intersects them into the
+//! corners A (front-left), B (rear-left), C (rear-right), D (front-right), takes length,
+//! width, the boards' height (robust top edge per wall, median over the walls) and omega, and
+//! propagates every fit's covariance to a 1-sigma per figure. The truck type's expected size
+//! ranges catch a wrong pipeline; a missing or too thin surface is an error naming it.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use bedscan_pipeline::calibration::Calibration;
+use bedscan_pipeline::geom::intersect_three_planes;
+use bedscan_pipeline::labels;
+use bedscan_pipeline::measurement::{BedFigures, Measurement};
+use bedscan_pipeline::{
+    BuildContext, Input, Need, Output, PointCloud, PortType, Ports, RunContext, Stage, StageError,
+};
+use nalgebra::{DMatrix, DVector, Vector3};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::Deserialize;
+use serde_json::json;
+
+use crate::bed_fit::{
+    fit_plane_model, median, top_edge, BoardGeometry, FitModel, RayPlane, TopEdge,
+};
+
+/// How planes are fitted.
+#[derive(Clone, Copy, Debug, Deserialize, JsonSchema, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PlaneFitMethod {
+    /// Residuals along the beams from the sensor (needs the sensor position).
+    #[default]
+    Rays,
+    /// Plain orthogonal total least squares (tilts obliquely seen walls; for comparison).
+    Tls,
+}
+
+#[derive(Clone, Debug, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BedCornersConfig {
+    /// Expected inner length of this truck type, [min, max] millimetres.
+    pub length_mm: [f64; 2],
+    /// Expected inner width of this truck type, [min, max] millimetres.
+    pub width_mm: [f64; 2],
+    /// Expected board height of this truck type, [min, max] millimetres.
+    pub height_mm: [f64; 2],
+    /// |omega| above which the truck must be re-parked (degrees).
+    pub repark_omega_deg: f64,
+    /// Calibration file (the calibration pipeline's output): gives the sensor position in W
+    /// for the beam-model fit. An upstream calibration input is used when this is empty.
+    #[serde(default)]
+    pub calibration: String,
+    /// Sensor (rotation centre) position in W, metres; overrides the calibration's.
+    #[serde(default)]
+    pub sensor_position: Option<[f64; 3]>,
+    /// Plane fit: `rays` (beam noise model, default) or `tls`.
+    #[serde(default)]
+    pub fit: PlaneFitMethod,
+    /// Fewest points a surface (floor, each wall) needs.
+    #[serde(default = "d_min_points")]
+    pub min_points: usize,
+    /// Smallest spread (standard deviation, metres) of a surface's points along each of its
+    /// two in-plane axes; a thinner surface cannot define a plane.
+    #[serde(default = "d_min_spread")]
+    pub min_spread_m: f64,
+    /// Points further than this many robust sigmas from a fitted plane are dropped.
+    #[serde(default = "d_trim")]
+    pub trim_sigma: f64,
+    /// Thickest board top considered by the top-edge estimate (metres).
+    #[serde(default = "d_thickness")]
+    pub board_thickness_max_m: f64,
+}
+
+fn d_min_points() -> usize {
+    200
+}
+fn d_min_spread() -> f64 {
+    0.05
+}
+fn d_trim() -> f64 {
+    3.5
+}
+fn d_thickness() -> f64 {
+    0.15
+}
+
+pub struct BedCorners {
+    config: BedCornersConfig,
+    /// Sensor position from the options (sensor_position or the calibration file).
+    sensor: Option<[f64; 3]>,
+}
+
+const SURFACES: [(u8, &str); 5] = [
+    (labels::BED_FLOOR, "bed floor"),
+    (labels::WALL_FRONT, "front wall"),
+    (labels::WALL_REAR, "rear wall"),
+    (labels::WALL_LEFT, "left wall"),
+    (labels::WALL_RIGHT, "right wall"),
+];
+/// Fit / clean rounds at most (they usually settle in three).
+const MAX_PASSES: usize = 5;
+const FLOOR: usize = 0;
+const FRONT: usize = 1;
+const REAR: usize = 2;
+const LEFT: usize = 3;
+const RIGHT: usize = 4;
+
+fn sensor_from_calibration(cal: &Calibration) -> [f64; 3] {
+    let m = cal.world_from_rotation();
+    [m[(0, 3)], m[(1, 3)], m[(2, 3)]]
+}
+
+impl Stage for BedCorners {
+    type Config = BedCornersConfig;
+    const TYPE: &'static str = "bed_corners";
+    const SUMMARY: &'static str =
+        "Measure a labelled bed: corners A-D, length, width, height, omega, repark, 1-sigma (mm, deg)";
+
+    fn new(config: BedCornersConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
+        for (name, r) in [
+            ("length_mm", config.length_mm),
+            ("width_mm", config.width_mm),
+            ("height_mm", config.height_mm),
+        ] {
+            if !(r[0] >= 0.0 && r[0] < r[1]) {
+                return Err(StageError::param(
+                    name,
+                    format!("must be [min, max] with 0 <= min < max, got {r:?}"),
+                ));
+            }
+        }
+        if !(config.repark_omega_deg >= 0.0) {
+            return Err(StageError::param("repark_omega_deg", "must be >= 0"));
+        }
+        if config.min_points < 10 {
+            return Err(StageError::param("min_points", "must be at least 10"));
+        }
+        if !(config.trim_sigma >= 2.0) {
+            return Err(StageError::param("trim_sigma", "must be at least 2"));
+        }
+        if !(config.min_spread_m > 0.0) || !(config.board_thickness_max_m > 0.0) {
+            return Err(StageError::param(
+                "min_spread_m",
+                "min_spread_m and board_thickness_max_m must be positive",
+            ));
+        }
+        let mut sensor = config.sensor_position;
+        if sensor.is_none() && !config.calibration.is_empty() {
+            let path = PathBuf::from(&config.calibration);
+            let cal = Calibration::load(&path)?;
+            sensor = Some(sensor_from_calibration(&cal));
+        }
+        Ok(BedCorners { config, sensor })
+    }
+
+    fn ports(&self) -> Ports {
+        Ports::new(
+            &[
+                (PortType::Cloud, Need::One),
+                (PortType::Calibration, Need::Optional),
+            ],
+            &[PortType::Measurement],
+        )
+    }
+
+    fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
+        let cloud = input.cloud()?;
+        let sensor = self
+            .sensor
+            .or_else(|| input.calibration_opt().map(|c| sensor_from_calibration(c)));
+        let model = match (self.config.fit, sensor) {
+            (PlaneFitMethod::Rays, Some(s)) => FitModel::Rays { sensor: s },
+            (PlaneFitMethod::Rays, None) => {
+                return Err(StageError::param(
+                    "calibration",
+                    "the beam-model fit needs the sensor position: give `calibration`, `sensor_position`, a calibration input, or `fit: tls`",
+                ))
+            }
+            (PlaneFitMethod::Tls, _) => FitModel::Tls,
+        };
+        let range_offset_sigma = input
+            .calibration_opt()
+            .map(|c| c.range_offset_sigma_m)
+            .unwrap_or(0.0);
+        let m = self.measure(cloud, model, range_offset_sigma)?;
+        let summary = serde_json::to_value(&m).unwrap_or_default();
+        Ok(Output {
+            measurement: Some(Arc::new(m)),
+            summary,
+            ..Default::default()
+        })
+    }
+}
+
+/// The five fitted surfaces and the figures they give.
+struct Fitted {
+    planes: Vec<RayPlane>,
+}
+
+fn orient_hint(k: usize, centre: &Vector3<f64>, pts: &[Vector3<f64>]) -> Vector3<f64> {
+    if k == FLOOR {
+        return Vector3::z();
+    }
+    // Walls: normal pointing out of the bed (from the bed's centre to the wall).
+    let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+    let mut d = mean - centre;
+    d.z = 0.0;
+    d
+}
+
+/// Corners, length, width, omega from five planes given as (normal, offset).
+fn figures_from(planes: &[(Vector3<f64>, f64); 5]) -> Option<[f64; 15]> {
+    let corner = |a: usize, b: usize| {
+        intersect_three_planes(
+            [planes[FLOOR].0, planes[a].0, planes[b].0],
+            [planes[FLOOR].1, planes[a].1, planes[b].1],
+            0.3,
+        )
+    };
+    let a = corner(FRONT, LEFT)?;
+    let b = corner(REAR, LEFT)?;
+    let c = corner(REAR, RIGHT)?;
+    let d = corner(FRONT, RIGHT)?;
+    let length = ((a - b).norm() + (d - c).norm()) / 2.0;
+    let width = ((a - d).norm() + (b - c).norm()) / 2.0;
+    let omega = omega_deg(&a, &b);
+    Some([
+        a.x, a.y, a.z, b.x, b.y, b.z, c.x, c.y, c.z, d.x, d.y, d.z, length, width, omega,
+    ])
+}
+
+/// frames.md: the signed angle, counter-clockwise about +z, from +y to the line AB in the x-y
+/// plane, as a line (in (-90, 90]).
+pub fn omega_deg(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    let v = b - a;
+    // Rz(w) * (0, 1) = (-sin w, cos w).
+    let mut w = (-v.x).atan2(v.y).to_degrees();
+    while w > 90.0 {
+        w -= 180.0;
+    }
+    while w <= -90.0 {
+        w += 180.0;
+    }
+    w
+}
+
+fn corners(fig: &[f64; 15]) -> [Vector3<f64>; 4] {
+    std::array::from_fn(|i| Vector3::new(fig[3 * i], fig[3 * i + 1], fig[3 * i + 2]))
+}
+
+/// Each surface's points without its neighbours' parts (see `measure`). A surface that would
+/// keep too few points keeps its first-pass points (the fit then fails or passes on those).
+///
+/// The cuts are made on where each point's *beam* crosses the surface's plane, not on the
+/// point: the beam's direction is exact, the point is displaced along it by the range noise,
+/// and cutting on the noisy point (say, heights under the top edge) keeps the points whose
+/// error happens to move them inside the cut, which biases the fit (a ~1 mm tilt of a board).
+fn clean_groups(
+    groups: &[Vec<Vector3<f64>>],
+    planes: &[RayPlane],
+    fig: &[f64; 15],
+    edges: &[TopEdge],
+    min_points: usize,
+    sensor: Option<Vector3<f64>>,
+) -> Vec<Vec<Vector3<f64>>> {
+    let on_plane = |p: &Vector3<f64>, plane: &RayPlane| -> Vector3<f64> {
+        match sensor {
+            Some(s) => {
+                let d = (p - s).normalize();
+                let cos = plane.normal.dot(&d);
+                if cos.abs() < 1e-3 {
+                    *p
+                } else {
+                    s + d * ((plane.offset - plane.normal.dot(&s)) / cos)
+                }
+            }
+            None => *p,
+        }
+    };
+    let [a, b, c, d] = corners(fig);
+    let floor = &planes[FLOOR];
+    // Clearance from neighbouring surfaces: well beyond the noise, far below a board's size.
+    let clear = |p: &RayPlane| (4.0 * p.sigma_range_m).clamp(0.03, 0.08);
+    let ends = [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)];
+    groups
+        .par_iter()
+        .enumerate()
+        .map(|(k, g)| {
+            let kept: Vec<Vector3<f64>> = if k == FLOOR {
+                g.iter()
+                    .filter(|p| {
+                        let q = on_plane(p, floor);
+                        [FRONT, REAR, LEFT, RIGHT]
+                            .iter()
+                            .all(|&w| -planes[w].distance(&q) > clear(&planes[w]))
+                    })
+                    .copied()
+                    .collect()
+            } else {
+                let (_, p0, p1) = ends[[FRONT, REAR, LEFT, RIGHT]
+                    .iter()
+                    .position(|&w| w == k)
+                    .unwrap()];
+                let edge = &edges[[FRONT, REAR, LEFT, RIGHT]
+                    .iter()
+                    .position(|&w| w == k)
+                    .unwrap()];
+                let along = (p1 - p0).normalize();
+                let (s0, s1) = (along.dot(&p0), along.dot(&p1));
+                let margin = clear(&planes[k]) + 0.02;
+                g.iter()
+                    .filter(|p| {
+                        let q = on_plane(p, &planes[k]);
+                        let s = along.dot(&q);
+                        let h = floor.distance(&q);
+                        s > s0 + margin
+                            && s < s1 - margin
+                            && h < edge.height_m - margin
+                            && h > clear(floor)
+                    })
+                    .copied()
+                    .collect()
+            };
+            if kept.len() >= min_points {
+                kept
+            } else {
+                g.clone()
+            }
+        })
+        .collect()
+}
+
+impl BedCorners {
+    fn measure(
+        &self,
+        cloud: &PointCloud,
+        model: FitModel,
+        range_offset_sigma: f64,
+    ) -> Result<Measurement, StageError> {
+        let c = &self.config;
+        let lab = cloud.label.as_ref().ok_or_else(|| {
+            StageError::input("the cloud has no labels: run a segmenter (segment_bed) first")
+        })?;
+        let groups: Vec<Vec<Vector3<f64>>> = SURFACES
+            .par_iter()
+            .map(|(code, _)| {
+                (0..cloud.len())
+                    .filter(|&i| lab[i] == *code)
+                    .map(|i| cloud.point(i))
+                    .collect()
+            })
+            .collect();
+        for (g, (_, name)) in groups.iter().zip(SURFACES) {
+            if g.len() < c.min_points {
+                return Err(StageError::failed(format!(
+                    "{name}: {} points labelled, at least {} needed (option min_points): the surface is missing or hidden",
+                    g.len(),
+                    c.min_points
+                )));
+            }
+        }
+        let all: Vec<Vector3<f64>> = groups.iter().flatten().copied().collect();
+        let centre = all.iter().sum::<Vector3<f64>>() / all.len() as f64;
+        let sensor = match model {
+            FitModel::Rays { sensor } => Vector3::from(sensor),
+            FitModel::Tls => Vector3::new(centre.x, centre.y, centre.z + 5.0),
+        };
+        let every: Vec<Vector3<f64>> = (0..cloud.len())
+            .into_par_iter()
+            .map(|i| cloud.point(i))
+            .collect();
+        // First pass on the labels as given; the second refits each surface without the
+        // parts that belong to its neighbours: a wall's top strip (horizontal, it would tilt
+        // the wall outward), the columns next to the perpendicular walls, and the floor's
+        // rim against the walls.
+        let mut groups = groups;
+        let mut pass = 0;
+        let mut last_sizes = vec![];
+        let (fitted, fig, edges) = loop {
+            let fitted = self.fit_all(&groups, model, &centre)?;
+            let params: [(Vector3<f64>, f64); 5] =
+                std::array::from_fn(|k| (fitted.planes[k].normal, fitted.planes[k].offset));
+            let fig = figures_from(&params).ok_or_else(|| {
+                StageError::failed("bed corners: the floor and wall planes do not intersect in four corners (walls near parallel?)")
+            })?;
+            let edges = self.edges(&fitted.planes, &fig, &every, sensor)?;
+            pass += 1;
+            // The first planes can be far off (a grazing board with its top strip in the
+            // label tilts by degrees), so the cleaning is repeated until it settles.
+            let sizes: Vec<usize> = groups.iter().map(|g| g.len()).collect();
+            if pass == MAX_PASSES || (pass > 1 && sizes == last_sizes) {
+                break (fitted, fig, edges);
+            }
+            last_sizes = sizes;
+            let beam_origin = match model {
+                FitModel::Rays { sensor } => Some(Vector3::from(sensor)),
+                FitModel::Tls => None,
+            };
+            groups = clean_groups(
+                &groups,
+                &fitted.planes,
+                &fig,
+                &edges,
+                self.config.min_points,
+                beam_origin,
+            );
+        };
+        let planes = &fitted.planes;
+        let floor = &planes[FLOOR];
+        let mut wall_heights = serde_json::Map::new();
+        let mut heights = vec![];
+        let mut height_sigmas = vec![];
+        for (k, edge) in [FRONT, REAR, LEFT, RIGHT].into_iter().zip(&edges) {
+            wall_heights.insert(
+                SURFACES[k].1.to_string(),
+                json!({"height_mm": edge.height_m * 1000.0, "sigma_mm": edge.sigma_m * 1000.0, "beams": edge.beams}),
+            );
+            heights.push(edge.height_m);
+            height_sigmas.push(edge.sigma_m);
+        }
+        let height = median(&mut heights.clone());
+        // Median of four ~ mean of the middle two: sqrt(pi/2)/2 of one wall's sigma, plus the
+        // floor offset's own uncertainty (shared by all four heights).
+        let mean_sigma2 = height_sigmas.iter().map(|s| s * s).sum::<f64>() / 4.0;
+        let height_sigma =
+            ((std::f64::consts::FRAC_PI_2 * mean_sigma2 / 4.0) + floor.covariance[(2, 2)]).sqrt();
+
+        let sig = self.propagate(planes, model, &groups, &centre, range_offset_sigma)?;
+        let mm = |i: usize| [fig[i] * 1000.0, fig[i + 1] * 1000.0, fig[i + 2] * 1000.0];
+        let smm = |i: usize| [sig[i] * 1000.0, sig[i + 1] * 1000.0, sig[i + 2] * 1000.0];
+        let figures = BedFigures {
+            a_mm: mm(0),
+            b_mm: mm(3),
+            c_mm: mm(6),
+            d_mm: mm(9),
+            length_mm: fig[12] * 1000.0,
+            width_mm: fig[13] * 1000.0,
+            height_mm: height * 1000.0,
+            omega_deg: fig[14],
+        };
+        let sigma = BedFigures {
+            a_mm: smm(0),
+            b_mm: smm(3),
+            c_mm: smm(6),
+            d_mm: smm(9),
+            length_mm: sig[12] * 1000.0,
+            width_mm: sig[13] * 1000.0,
+            height_mm: height_sigma * 1000.0,
+            omega_deg: sig[14],
+        };
+        for (name, value, range) in [
+            ("length", figures.length_mm, c.length_mm),
+            ("width", figures.width_mm, c.width_mm),
+            ("height", figures.height_mm, c.height_mm),
+        ] {
+            if value < range[0] || value > range[1] {
+                return Err(StageError::failed(format!(
+                    "bed {name} {value:.1} mm is outside this truck type's expected range [{}, {}] mm (option {name}_mm): wrong truck type for this pipeline, or a bad segmentation",
+                    range[0], range[1]
+                )));
+            }
+        }
+        let surfaces: serde_json::Map<String, serde_json::Value> = SURFACES
+            .iter()
+            .zip(planes)
+            .zip(&groups)
+            .map(|(((_, name), p), g)| {
+                (
+                    name.to_string(),
+                    json!({
+                        "points": g.len(), "used": p.used, "rms_mm": p.rms_m * 1000.0,
+                        "range_sigma_mm": p.sigma_range_m * 1000.0,
+                        "normal": [p.normal.x, p.normal.y, p.normal.z], "offset_m": p.offset,
+                        "spread_m": p.spread_m,
+                    }),
+                )
+            })
+            .collect();
+        Ok(Measurement {
+            repark: figures.omega_deg.abs() > c.repark_omega_deg,
+            figures,
+            sigma,
+            source: "bed_corners".into(),
+            quality: json!({
+                "fit": match model { FitModel::Rays { .. } => "rays", FitModel::Tls => "tls" },
+                "surfaces": surfaces,
+                "wall_heights": wall_heights,
+                "range_offset_sigma_mm": range_offset_sigma * 1000.0,
+            }),
+        })
+    }
+
+    /// The top edge of each wall (front, rear, left, right) from every beam near it.
+    fn edges(
+        &self,
+        planes: &[RayPlane],
+        fig: &[f64; 15],
+        every: &[Vector3<f64>],
+        sensor: Vector3<f64>,
+    ) -> Result<Vec<TopEdge>, StageError> {
+        let [a, b, c, d] = corners(fig);
+        [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)]
+            .par_iter()
+            .map(|&(k, p0, p1)| {
+                let along = (p1 - p0).normalize();
+                let (s0, s1) = (along.dot(&p0), along.dot(&p1));
+                // The board's interior part: beams near a corner see two boards.
+                let inset = 0.1 * (s1 - s0);
+                let g = BoardGeometry {
+                    sensor,
+                    face_normal: planes[k].normal,
+                    face_offset: planes[k].offset,
+                    floor_normal: planes[FLOOR].normal,
+                    floor_offset: planes[FLOOR].offset,
+                    along,
+                    span: [s0 + inset, s1 - inset],
+                    max_thickness_m: self.config.board_thickness_max_m,
+                    sigma_range_m: planes[k].sigma_range_m.max(0.002),
+                };
+                top_edge(every, &g).ok_or_else(|| {
+                    StageError::failed(format!(
+                        "{}: too few beams reach its top edge to measure the height",
+                        SURFACES[k].1
+                    ))
+                })
+            })
+            .collect()
+    }
+
+    fn fit_all(
+        &self,
+        groups: &[Vec<Vector3<f64>>],
+        model: FitModel,
+        centre: &Vector3<f64>,
+    ) -> Result<Fitted, StageError> {
+        let c = &self.config;
+        let planes: Vec<Result<RayPlane, StageError>> = groups
+            .par_iter()
+            .enumerate()
+            .map(|(k, g)| {
+                let name = SURFACES[k].1;
+                let p = fit_plane_model(g, model, orient_hint(k, centre, g), c.trim_sigma)
+                    .ok_or_else(|| StageError::failed(format!("{name}: its points do not define a plane")))?;
+                if p.spread_m[1] < c.min_spread_m {
+                    return Err(StageError::failed(format!(
+                        "{name}: too thin to define a plane: its points spread {:.3} m across (option min_spread_m = {})",
+                        p.spread_m[1], c.min_spread_m
+                    )));
+                }
+                if p.used < c.min_points {
+                    return Err(StageError::failed(format!("{name}: only {} points fit a plane (option min_points)", p.used)));
+                }
+                Ok(p)
+            })
+            .collect();
+        Ok(Fitted {
+            planes: planes.into_iter().collect::<Result<_, _>>()?,
+        })
+    }
+
+    /// 1-sigma of corners, length, width, omega: the five planes' covariances (independent
+    /// fits) through a numerical Jacobian; plus, when the calibration's range offset is
+    /// uncertain, the effect of shifting every range by its sigma (refit, difference).
+    fn propagate(
+        &self,
+        planes: &[RayPlane],
+        model: FitModel,
+        groups: &[Vec<Vector3<f64>>],
+        centre: &Vector3<f64>,
+        range_offset_sigma: f64,
+    ) -> Result<[f64; 15], StageError> {
+        let base: [(Vector3<f64>, f64); 5] =
+            std::array::from_fn(|k| (planes[k].normal, planes[k].offset));
+        let f0 = figures_from(&base)
+            .ok_or_else(|| StageError::failed("bed corners: degenerate planes"))?;
+        let mut jac = DMatrix::zeros(15, 15);
+        let h = 1e-6;
+        for k in 0..5 {
+            for j in 0..3 {
+                let mut delta = Vector3::zeros();
+                let mut eval = |s: f64| {
+                    delta[j] = s * h;
+                    let mut p = base;
+                    p[k] = planes[k].perturbed(&delta);
+                    figures_from(&p)
+                };
+                let (plus, minus) = (eval(1.0), eval(-1.0));
+                if let (Some(a), Some(b)) = (plus, minus) {
+                    for r in 0..15 {
+                        jac[(r, k * 3 + j)] = (a[r] - b[r]) / (2.0 * h);
+                    }
+                }
+            }
+        }
+        let mut cov = DMatrix::zeros(15, 15);
+        for k in 0..5 {
+            cov.view_mut((k * 3, k * 3), (3, 3))
+                .copy_from(&planes[k].covariance);
+        }
+        let out = &jac * cov * jac.transpose();
+        let mut extra = DVector::zeros(15);
+        if range_offset_sigma > 0.0 {
+            if let FitModel::Rays { sensor } = model {
+                let s = Vector3::from(sensor);
+                let shifted: Vec<Vec<Vector3<f64>>> = groups
+                    .iter()
+                    .map(|g| {
+                        g.iter()
+                            .map(|p| p + (p - s).normalize() * range_offset_sigma)
+                            .collect()
+                    })
+                    .collect();
+                let refit = self.fit_all(&shifted, model, centre)?;
+                let p: [(Vector3<f64>, f64); 5] =
+                    std::array::from_fn(|k| (refit.planes[k].normal, refit.planes[k].offset));
+                if let Some(f1) = figures_from(&p) {
+                    for r in 0..15 {
+                        extra[r] = f1[r] - f0[r];
+                    }
+                }
+            }
+        }
+        Ok(std::array::from_fn(|r| {
+            (out[(r, r)] + extra[r] * extra[r]).max(0.0).sqrt()
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bed_scene_test::{foam, heavy, light, scan, scan_spec, truth, TruckSpec};
+    use crate::segment_bed::{SegmentBed, SegmentBedConfig};
+
+    fn corners_config(kind: &str, sensor: [f64; 3]) -> BedCornersConfig {
+        let (l, w, h) = match kind {
+            "heavy" => ([8000.0, 11000.0], [2200.0, 2600.0], [500.0, 1200.0]),
+            "light" => ([3500.0, 5000.0], [1800.0, 2300.0], [300.0, 800.0]),
+            _ => ([1800.0, 2200.0], [1600.0, 2000.0], [400.0, 600.0]),
+        };
+        BedCornersConfig {
+            length_mm: l,
+            width_mm: w,
+            height_mm: h,
+            repark_omega_deg: 1.0,
+            calibration: String::new(),
+            sensor_position: Some(sensor),
+            fit: PlaneFitMethod::Rays,
+            min_points: d_min_points(),
+            min_spread_m: d_min_spread(),
+            trim_sigma: d_trim(),
+            board_thickness_max_m: d_thickness(),
+        }
+    }
+
+    fn segment(t: &TruckSpec, cloud: PointCloud) -> PointCloud {
+        let on_ground = t.floor == 0.0;
+        let config: SegmentBedConfig = serde_json::from_value(json!({
+            "region_min": [-1.0, -3.0, -0.5], "region_max": [7.5, 15.0, 5.0], "cab_toward": "-y",
+            "floor_height_m": if on_ground { [-0.05, 0.05] } else { [0.3, 2.5] },
+        }))
+        .unwrap();
+        let stage = SegmentBed::new(config, &BuildContext::default()).unwrap();
+        let out = stage
+            .run(&Input::single(Output::cloud(cloud)), &RunContext::default())
+            .unwrap();
+        (*out.cloud.unwrap()).clone()
+    }
+
+    fn measure(config: BedCornersConfig, cloud: PointCloud) -> Result<Measurement, StageError> {
+        let stage = BedCorners::new(config, &BuildContext::default())?;
+        let out = stage.run(&Input::single(Output::cloud(cloud)), &RunContext::default())?;
+        Ok((*out.measurement.unwrap()).clone())
+    }
+
+    /// Every figure within 4 of its reported sigma (plus 0.5 mm for the truth's own
+    /// discretisation, none here) of the truth, and the sigma itself sane.
+    fn check(m: &Measurement, t: &bedscan_pipeline::measurement::BedFigures, label: &str) {
+        let f = &m.figures;
+        let s = &m.sigma;
+        let mut rows = vec![
+            ("length", f.length_mm, t.length_mm, s.length_mm),
+            ("width", f.width_mm, t.width_mm, s.width_mm),
+            ("height", f.height_mm, t.height_mm, s.height_mm),
+            ("omega", f.omega_deg, t.omega_deg, s.omega_deg),
+        ];
+        for (name, fm, tm, sm) in [("A", f.a_mm, t.a_mm, s.a_mm), ("C", f.c_mm, t.c_mm, s.c_mm)] {
+            for k in 0..3 {
+                rows.push((name, fm[k], tm[k], sm[k]));
+            }
+        }
+        for (name, measured, truth, sigma) in rows {
+            assert!(sigma > 0.0 && sigma < 5.0, "{label} {name}: sigma {sigma}");
+            assert!(
+                (measured - truth).abs() <= 4.0 * sigma,
+                "{label} {name}: measured {measured:.3} truth {truth:.3} sigma {sigma:.3}"
+            );
+        }
+    }
+
+    #[test]
+    fn heavy_light_and_foam_beds_match_the_truth_within_sigma() {
+        let cases = [
+            ("heavy", heavy(3.5, [0.6, -0.8]), [3.6, 6.0, 5.5]),
+            ("light", light(-4.0, [-0.5, 0.7]), [2.8, 5.3, 4.5]),
+            ("foam", foam(1.2), [1.3, 2.0, 3.5]),
+        ];
+        for (seed, (kind, t, sensor)) in cases.into_iter().enumerate() {
+            let cloud = segment(&t, scan(&t, &scan_spec(sensor, 10 + seed as u64)));
+            let m = measure(corners_config(kind, sensor), cloud).unwrap();
+            check(&m, &truth(&t), kind);
+            assert_eq!(m.repark, t.yaw.to_degrees().abs() > 1.0, "{kind}");
+        }
+    }
+
+    #[test]
+    fn omega_is_a_line_angle_from_plus_y() {
+        let o = Vector3::zeros();
+        assert!((omega_deg(&o, &Vector3::new(0.0, 1.0, 0.0))).abs() < 1e-12);
+        // Same line either way round.
+        assert!((omega_deg(&o, &Vector3::new(0.0, -1.0, 0.0))).abs() < 1e-12);
+        // Counter-clockwise from +y is toward -x.
+        assert!((omega_deg(&o, &Vector3::new(-1.0, 10.0, 0.0)) - 5.710593).abs() < 1e-5);
+        assert!((omega_deg(&o, &Vector3::new(1.0, -10.0, 0.0)) - 5.710593).abs() < 1e-5);
+        assert_eq!(omega_deg(&o, &Vector3::new(1.0, 0.0, 0.0)), 90.0);
+    }
+
+    #[test]
+    fn missing_wall_wrong_truck_and_unlabelled_clouds_fail_clearly() {
+        let t = light(2.0, [0.0, 0.0]);
+        let sensor = [2.8, 5.3, 4.5];
+        let cloud = segment(&t, scan(&t, &scan_spec(sensor, 21)));
+        // Wrong truck type: a light bed through the heavy pipeline's ranges.
+        let err = measure(corners_config("heavy", sensor), cloud.clone())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("length") && err.contains("wrong truck type"),
+            "{err}"
+        );
+        // A missing wall: drop the rear wall's labels.
+        let l: Vec<u8> = cloud
+            .label
+            .as_ref()
+            .unwrap()
+            .iter()
+            .map(|&l| {
+                if l == labels::WALL_REAR {
+                    labels::OTHER
+                } else {
+                    l
+                }
+            })
+            .collect();
+        let err = measure(corners_config("light", sensor), cloud.with_labels(l))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("rear wall") && err.contains("missing"),
+            "{err}"
+        );
+        // No labels at all.
+        let bare = PointCloud::from_xyz(
+            bedscan_pipeline::Frame::World,
+            vec![0.0; 3],
+            vec![0.0; 3],
+            vec![0.0; 3],
+        );
+        let err = measure(corners_config("light", sensor), bare)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no labels"), "{err}");
+        // No sensor position for the beam model.
+        let mut c = corners_config("light", sensor);
+        c.sensor_position = None;
+        let err = measure(c, cloud).unwrap_err().to_string();
+        assert!(err.contains("calibration"), "{err}");
+    }
+
+    #[test]
+    fn a_wall_reduced_to_a_line_is_too_thin() {
+        let t = light(0.0, [0.0, 0.0]);
+        let sensor = [2.8, 5.3, 4.5];
+        let cloud = segment(&t, scan(&t, &scan_spec(sensor, 22)));
+        let lab = cloud.label.as_ref().unwrap();
+        // Keep only the left wall's points within 1 cm of one height: a line, not a plane.
+        let z_line = t.floor + 0.25;
+        let keep: Vec<bool> = (0..cloud.len())
+            .map(|i| lab[i] != labels::WALL_LEFT || (cloud.z[i] as f64 - z_line).abs() < 0.01)
+            .collect();
+        let err = measure(corners_config("light", sensor), cloud.filter(&keep))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("left wall") && (err.contains("too thin") || err.contains("points")),
+            "{err}"
+        );
+    }
+}
