@@ -99,7 +99,7 @@ pub fn fit_from_moments(
     let vals = order.map(|i| eig.eigenvalues[i]);
     let vecs = order.map(|i| eig.eigenvectors.column(i).into_owned());
     // A line or a point: the two smallest eigenvalues vanish and the normal is arbitrary.
-    if !(vals[1] > 1e-18) {
+    if vals[1].is_nan() || vals[1] <= 1e-18 {
         return None;
     }
     let normal = vecs[0].normalize();

@@ -2,6 +2,8 @@
 //! its config struct, docs, `Stage` impl and tests, then add one line to
 //! [`register_builtin`].
 
+pub mod plugin;
+
 use bedscan_pipeline::Registry;
 
 pub mod bed_corners;
@@ -13,6 +15,7 @@ pub mod segment_bed;
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<bed_corners::BedCorners>();
+    registry.register::<plugin::PluginStage>();
     registry.register::<segment_bed::SegmentBed>();
 }
 
