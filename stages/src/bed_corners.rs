@@ -72,6 +72,10 @@ pub struct BedCornersConfig {
     pub board_thickness_max_m: f64,
 }
 
+fn positive(v: f64) -> bool {
+    v.is_finite() && v > 0.0
+}
+
 fn d_min_points() -> usize {
     200
 }
@@ -123,23 +127,26 @@ impl Stage for BedCorners {
             ("width_mm", config.width_mm),
             ("height_mm", config.height_mm),
         ] {
-            if !(r[0] >= 0.0 && r[0] < r[1]) {
+            if r[0].is_nan()
+                || r[0] < 0.0
+                || r[0].partial_cmp(&r[1]) != Some(std::cmp::Ordering::Less)
+            {
                 return Err(StageError::param(
                     name,
                     format!("must be [min, max] with 0 <= min < max, got {r:?}"),
                 ));
             }
         }
-        if !(config.repark_omega_deg >= 0.0) {
+        if config.repark_omega_deg.is_nan() || config.repark_omega_deg < 0.0 {
             return Err(StageError::param("repark_omega_deg", "must be >= 0"));
         }
         if config.min_points < 10 {
             return Err(StageError::param("min_points", "must be at least 10"));
         }
-        if !(config.trim_sigma >= 2.0) {
+        if config.trim_sigma.is_nan() || config.trim_sigma < 2.0 {
             return Err(StageError::param("trim_sigma", "must be at least 2"));
         }
-        if !(config.min_spread_m > 0.0) || !(config.board_thickness_max_m > 0.0) {
+        if !positive(config.min_spread_m) || !positive(config.board_thickness_max_m) {
             return Err(StageError::param(
                 "min_spread_m",
                 "min_spread_m and board_thickness_max_m must be positive",
@@ -594,9 +601,9 @@ impl BedCorners {
             }
         }
         let mut cov = DMatrix::zeros(15, 15);
-        for k in 0..5 {
+        for (k, plane) in planes.iter().enumerate() {
             cov.view_mut((k * 3, k * 3), (3, 3))
-                .copy_from(&planes[k].covariance);
+                .copy_from(&plane.covariance);
         }
         let out = &jac * cov * jac.transpose();
         let mut extra = DVector::zeros(15);

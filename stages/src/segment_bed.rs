@@ -179,7 +179,9 @@ impl Stage for SegmentBed {
 
     fn new(config: SegmentBedConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
         for k in 0..3 {
-            if !(config.region_min[k] < config.region_max[k]) {
+            if config.region_min[k].partial_cmp(&config.region_max[k])
+                != Some(std::cmp::Ordering::Less)
+            {
                 return Err(StageError::param(
                     "region_max",
                     format!(
@@ -189,7 +191,9 @@ impl Stage for SegmentBed {
                 ));
             }
         }
-        if !(config.floor_height_m[0] < config.floor_height_m[1]) {
+        if config.floor_height_m[0].partial_cmp(&config.floor_height_m[1])
+            != Some(std::cmp::Ordering::Less)
+        {
             return Err(StageError::param(
                 "floor_height_m",
                 "must be [min, max] with min < max",
@@ -206,17 +210,20 @@ impl Stage for SegmentBed {
             ("board_thickness_max_m", config.board_thickness_max_m),
         ];
         for (name, v) in positive {
-            if !(v > 0.0 && v.is_finite()) {
+            if !(v.is_finite() && v > 0.0) {
                 return Err(StageError::param(
                     name,
                     format!("must be a positive number, got {v}"),
                 ));
             }
         }
-        if !(config.max_yaw_deg < 45.0) {
+        if config.max_yaw_deg >= 45.0 {
             return Err(StageError::param("max_yaw_deg", "must be under 45 degrees"));
         }
-        if !(config.wall_peak_share > 0.0 && config.wall_peak_share <= 1.0) {
+        if !(config.wall_peak_share.is_finite()
+            && config.wall_peak_share > 0.0
+            && config.wall_peak_share <= 1.0)
+        {
             return Err(StageError::param("wall_peak_share", "must be in (0, 1]"));
         }
         Ok(SegmentBed { config })
@@ -741,7 +748,8 @@ mod tests {
     fn check_walls(t: &TruckSpec, cloud: &PointCloud) {
         let (hl, hw) = (t.length / 2.0, t.width / 2.0);
         let tol = 0.06;
-        let cases: [(u8, Box<dyn Fn(f64, f64) -> bool>); 5] = [
+        type OnSurface = Box<dyn Fn(f64, f64) -> bool>;
+        let cases: [(u8, OnSurface); 5] = [
             (
                 labels::WALL_FRONT,
                 Box::new(move |u, _| (u - hl).abs() < tol),
