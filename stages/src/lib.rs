@@ -2,21 +2,26 @@
 //! its config struct, docs, `Stage` impl and tests, then add one line to
 //! [`register_builtin`].
 
-pub mod plugin;
-
 use bedscan_pipeline::Registry;
 
 pub mod bed_corners;
 pub mod bed_fit;
 #[cfg(test)]
 pub(crate) mod bed_scene_test;
+pub mod decode_sick;
+pub mod deskew;
+pub mod plugin;
 pub mod segment_bed;
+pub mod transform;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<bed_corners::BedCorners>();
+    registry.register::<decode_sick::DecodeSick>();
+    registry.register::<deskew::Deskew>();
     registry.register::<plugin::PluginStage>();
     registry.register::<segment_bed::SegmentBed>();
+    registry.register::<transform::Transform>();
 }
 
 /// A registry with every built-in stage.
