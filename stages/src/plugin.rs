@@ -149,3 +149,130 @@ impl Stage for PluginStage {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bedscan_pipeline::registry::BuildError;
+    use bedscan_pipeline::{Frame, PointCloud};
+    use serde_json::json;
+    use std::path::Path;
+
+    /// The shipped C example, compiled into a temp dir that lives as long as the test binary
+    /// (plugins are never unloaded).
+    fn box_rule() -> PathBuf {
+        static PATH: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+        PATH.get_or_init(|| {
+            let dir = Box::leak(Box::new(tempfile::tempdir().unwrap()));
+            let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../plugins/c-example/box_rule.c");
+            bedscan_plugin::testing::build_c_plugin(&src, "box_rule", &[], dir.path()).unwrap()
+        })
+        .clone()
+    }
+
+    fn options(path: &Path) -> serde_json::Value {
+        json!({
+            "path": path, "bed_min": [0.0, 0.0, 1.0], "bed_max": [4.0, 2.0, 1.5],
+            "cab_toward": "+x", "tolerance_m": 0.05,
+        })
+    }
+
+    fn build(
+        options: serde_json::Value,
+        validate_only: bool,
+    ) -> Result<Box<dyn bedscan_pipeline::registry::DynStage>, BuildError> {
+        let registry = crate::builtin_registry();
+        let ctx = BuildContext {
+            stage_id: "segment".into(),
+            validate_only,
+        };
+        registry.get("plugin").unwrap().build(options, &ctx)
+    }
+
+    #[test]
+    fn the_c_example_labels_a_cloud_through_the_stage() {
+        let stage = build(options(&box_rule()), false).unwrap();
+        assert_eq!(stage.ports().outputs, vec![PortType::Cloud]);
+        let pts = [
+            [2.0, 1.0, 1.0],  // floor
+            [4.0, 1.0, 1.2],  // front wall (cab toward +x)
+            [0.0, 1.0, 1.2],  // rear wall
+            [2.0, 2.0, 1.2],  // left wall (+y for a truck facing +x)
+            [2.0, 0.0, 1.3],  // right wall
+            [5.0, 1.0, 2.0],  // cab
+            [8.0, 8.0, 0.01], // ground
+            [2.0, 1.0, 3.0],  // above the bed: other
+        ];
+        let cloud = PointCloud::from_points(Frame::World, &pts.map(nalgebra::Vector3::from));
+        let out = stage
+            .run(&Input::single(Output::cloud(cloud)), &RunContext::default())
+            .unwrap();
+        let got = out.cloud.unwrap().label.clone().unwrap();
+        use labels::*;
+        assert_eq!(
+            &*got,
+            &[BED_FLOOR, WALL_FRONT, WALL_REAR, WALL_LEFT, WALL_RIGHT, CAB, GROUND, OTHER]
+        );
+        assert_eq!(out.summary["plugin"], "box_rule");
+        assert_eq!(out.summary["labels"]["bed floor"], 1);
+    }
+
+    #[test]
+    fn validate_dry_runs_create_on_the_options() {
+        let mut bad = options(&box_rule());
+        bad["tolerance_mm"] = json!(5);
+        let err = build(bad, true).err().unwrap().to_string();
+        assert!(
+            err.contains("unknown option `tolerance_mm`") && err.contains("box_rule"),
+            "{err}"
+        );
+        let mut bad = options(&box_rule());
+        bad["cab_toward"] = json!("up");
+        let err = build(bad, true).err().unwrap().to_string();
+        assert!(err.contains("option `cab_toward`"), "{err}");
+    }
+
+    #[test]
+    fn path_and_name_are_checked() {
+        let err = build(json!({"bed_min": [0, 0, 0]}), true)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("`path`") && err.contains("`name`"), "{err}");
+        let err = build(json!({"path": "a.so", "name": "a"}), true)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("not both"), "{err}");
+        let err = build(json!({"path": "/nonexistent/libbedscan_x.so"}), true)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("option `path`") && err.contains("/nonexistent/libbedscan_x.so"),
+            "{err}"
+        );
+        let err = build(json!({"name": "surely_not_installed"}), true)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("option `name`") && err.contains("libbedscan_surely_not_installed"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_cloud_in_another_frame_is_the_plugins_error() {
+        let stage = build(options(&box_rule()), false).unwrap();
+        let cloud = PointCloud::from_xyz(Frame::Lidar, vec![0.0], vec![0.0], vec![0.0]);
+        let err = stage
+            .run(&Input::single(Output::cloud(cloud)), &RunContext::default())
+            .err()
+            .unwrap();
+        assert!(
+            err.to_string().contains("needs a cloud in frame W"),
+            "{err}"
+        );
+    }
+}

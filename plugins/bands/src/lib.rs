@@ -134,7 +134,8 @@ impl Segmenter for Bands {
     fn new(config: Config) -> Result<Self, Error> {
         let c = &config;
         for k in 0..3 {
-            if !(c.region_min[k] < c.region_max[k]) {
+            // JSON has no NaN, so plain comparisons are complete here.
+            if c.region_min[k] >= c.region_max[k] {
                 return Err(format!(
                     "options `region_min`/`region_max`: axis {k} is empty or reversed"
                 )
@@ -161,8 +162,8 @@ impl Segmenter for Bands {
         if !(c.wall_peak_share > 0.0 && c.wall_peak_share <= 1.0) {
             return Err("option `wall_peak_share`: must be in (0, 1]".into());
         }
-        if !(c.floor_height_m[0] <= c.floor_height_m[1])
-            || !(c.ground_z_range_m[0] < c.ground_z_range_m[1])
+        if c.floor_height_m[0] > c.floor_height_m[1]
+            || c.ground_z_range_m[0] >= c.ground_z_range_m[1]
         {
             return Err(
                 "options `floor_height_m` / `ground_z_range_m`: [min, max] with min < max".into(),

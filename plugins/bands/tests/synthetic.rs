@@ -203,8 +203,8 @@ fn a_raised_bed_yawed_and_offset_is_labelled_on_its_true_faces() {
     let out = instance([0.3, 2.0]).segment(&cloud, None).unwrap();
     let worst = check(&truck, &cloud, &out.labels);
     assert!(worst < 0.004, "worst face offset error {worst} m");
-    assert!(out.labels.iter().any(|&l| l == labels::CAB), "no cab found");
-    assert!(out.labels.iter().any(|&l| l == labels::GROUND));
+    assert!(out.labels.contains(&labels::CAB), "no cab found");
+    assert!(out.labels.contains(&labels::GROUND));
     // The planes it returns are the five surfaces, each labelled.
     let planes: Vec<u8> = out.planes.iter().map(|(_, l)| *l).collect();
     assert_eq!(

@@ -44,6 +44,7 @@ pub fn build_c_plugin(
     for d in defines {
         cmd.arg(format!("-D{d}"));
     }
+    cmd.arg("-lm");
     let output = cmd
         .output()
         .map_err(|e| format!("cannot run the C compiler `{compiler}`: {e}"))?;
