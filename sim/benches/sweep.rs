@@ -8,7 +8,8 @@ use std::time::Instant;
 use bedscan_sim::{simulate, Scene};
 
 fn main() {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pipelines/scenes/bay-heavy-truck.yaml");
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pipelines/scenes/bay-heavy-truck.yaml");
     let mut scene = Scene::load(&path).unwrap_or_else(|e| panic!("{e}"));
     scene.platform.end_angle_deg = None;
     scene.platform.duration_s = Some(25.0);

@@ -230,7 +230,10 @@ pub struct EncoderSpec {
 
 impl Default for EncoderSpec {
     fn default() -> Self {
-        EncoderSpec { csv: Some(CsvEncoder::default()), telegram: None }
+        EncoderSpec {
+            csv: Some(CsvEncoder::default()),
+            telegram: None,
+        }
     }
 }
 
@@ -246,7 +249,10 @@ pub struct CsvEncoder {
 
 impl Default for CsvEncoder {
     fn default() -> Self {
-        CsvEncoder { sample_rate_hz: 200.0, tick_deg: 0.0 }
+        CsvEncoder {
+            sample_rate_hz: 200.0,
+            tick_deg: 0.0,
+        }
     }
 }
 
@@ -351,7 +357,10 @@ impl Default for RangeModel {
 impl RangeModel {
     /// A model with no noise, no bias, no dropouts and no dust (for exactness tests).
     pub fn noise_free() -> Self {
-        RangeModel { sigma_m: 0.0, ..RangeModel::default() }
+        RangeModel {
+            sigma_m: 0.0,
+            ..RangeModel::default()
+        }
     }
     /// Systematic error of a beam at SICK angle `theta_deg`, metres.
     pub fn bias_at(&self, theta_deg: f64) -> f64 {
@@ -478,7 +487,8 @@ impl Scene {
 
     /// Reads and validates a scene file.
     pub fn load(path: &Path) -> Result<Scene, SimError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SimError::file(path, format!("cannot read scene: {e}")))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| SimError::file(path, format!("cannot read scene: {e}")))?;
         Scene::from_yaml_str_named(&text, &path.display().to_string())
     }
 
@@ -501,17 +511,40 @@ impl Scene {
         let s = &self.sensor;
         finite_in("sensor.r_m", s.r_m, 0.0, 1.0)?;
         finite_in("sensor.time_offset_s", s.time_offset_s, -0.1, 0.1)?;
+        let nominal_us = 1e6 / s.mode.scan_frequency_hz();
+        if s.scan_period_us != 0 && (s.scan_period_us as f64 - nominal_us).abs() > 0.02 * nominal_us
+        {
+            return Err(SimError::invalid(
+                "sensor.scan_period_us",
+                format!(
+                    "{} us is more than 2% off the {} mode's {nominal_us} us",
+                    s.scan_period_us,
+                    s.mode.name()
+                ),
+            ));
+        }
         let p = &self.platform;
         finite_in("platform.rate_deg_s", p.rate_deg_s, -360.0, 360.0)?;
         if p.rate_deg_s == 0.0 {
-            return Err(SimError::invalid("platform.rate_deg_s", "the platform must turn (rate 0)"));
+            return Err(SimError::invalid(
+                "platform.rate_deg_s",
+                "the platform must turn (rate 0)",
+            ));
         }
         finite_in("platform.start_angle_deg", p.start_angle_deg, -1e5, 1e5)?;
         match (p.duration_s, p.end_angle_deg) {
             (Some(_), Some(_)) => {
-                return Err(SimError::invalid("platform", "give `duration_s` or `end_angle_deg`, not both"));
+                return Err(SimError::invalid(
+                    "platform",
+                    "give `duration_s` or `end_angle_deg`, not both",
+                ));
             }
-            (None, None) => return Err(SimError::invalid("platform", "give `duration_s` or `end_angle_deg`")),
+            (None, None) => {
+                return Err(SimError::invalid(
+                    "platform",
+                    "give `duration_s` or `end_angle_deg`",
+                ))
+            }
             (Some(d), None) => finite_in("platform.duration_s", d, 1e-3, 600.0)?,
             (None, Some(end)) => {
                 finite_in("platform.end_angle_deg", end, -1e5, 1e5)?;
@@ -525,24 +558,43 @@ impl Scene {
             }
         }
         if let Some(r) = &p.ripple {
-            finite_in("platform.ripple.amplitude_deg_s", r.amplitude_deg_s, 0.0, p.rate_deg_s.abs() * 0.999)?;
+            finite_in(
+                "platform.ripple.amplitude_deg_s",
+                r.amplitude_deg_s,
+                0.0,
+                p.rate_deg_s.abs() * 0.999,
+            )?;
             finite_in("platform.ripple.period_s", r.period_s, 1e-3, 1e4)?;
             finite_in("platform.ripple.phase_deg", r.phase_deg, -1e4, 1e4)?;
         }
         match (&p.encoder.csv, &p.encoder.telegram) {
             (Some(_), Some(_)) | (None, None) => {
-                return Err(SimError::invalid("platform.encoder", "give exactly one of `csv` or `telegram`"));
+                return Err(SimError::invalid(
+                    "platform.encoder",
+                    "give exactly one of `csv` or `telegram`",
+                ));
             }
             (Some(c), None) => {
-                finite_in("platform.encoder.csv.sample_rate_hz", c.sample_rate_hz, 1.0, 1e5)?;
+                finite_in(
+                    "platform.encoder.csv.sample_rate_hz",
+                    c.sample_rate_hz,
+                    1.0,
+                    1e5,
+                )?;
                 finite_in("platform.encoder.csv.tick_deg", c.tick_deg, 0.0, 10.0)?;
             }
             (None, Some(t)) => {
                 if t.ticks_per_rev < 4 {
-                    return Err(SimError::invalid("platform.encoder.telegram.ticks_per_rev", "needs at least 4 ticks per revolution"));
+                    return Err(SimError::invalid(
+                        "platform.encoder.telegram.ticks_per_rev",
+                        "needs at least 4 ticks per revolution",
+                    ));
                 }
                 if t.sign != 1 && t.sign != -1 {
-                    return Err(SimError::invalid("platform.encoder.telegram.sign", format!("{} is not +1 or -1", t.sign)));
+                    return Err(SimError::invalid(
+                        "platform.encoder.telegram.sign",
+                        format!("{} is not +1 or -1", t.sign),
+                    ));
                 }
                 // frames.md: the first reading keeps its raw u32 value on the unwrapped line,
                 // so the first unwrapped tick count must be a valid u32.
@@ -558,8 +610,15 @@ impl Scene {
         let m = &self.mounting;
         match (&m.world_from_rotation, &m.position_m) {
             (Some(rows), None) => {
-                if m.yaw_deg.is_some() || m.roll_deg.is_some() || m.pitch_deg.is_some() || m.axis.is_some() {
-                    return Err(SimError::invalid("mounting", "with `world_from_rotation`, leave out yaw/roll/pitch/axis"));
+                if m.yaw_deg.is_some()
+                    || m.roll_deg.is_some()
+                    || m.pitch_deg.is_some()
+                    || m.axis.is_some()
+                {
+                    return Err(SimError::invalid(
+                        "mounting",
+                        "with `world_from_rotation`, leave out yaw/roll/pitch/axis",
+                    ));
                 }
                 let mat = bedscan_pipeline::calibration::from_rows(rows);
                 bedscan_pipeline::geom::check_rigid(&mat, 1e-9)
@@ -571,20 +630,40 @@ impl Scene {
                 }
                 finite_in("mounting.yaw_deg", m.yaw_deg.unwrap_or(0.0), -360.0, 360.0)?;
                 finite_in("mounting.roll_deg", m.roll_deg.unwrap_or(0.0), -10.0, 10.0)?;
-                finite_in("mounting.pitch_deg", m.pitch_deg.unwrap_or(0.0), -10.0, 10.0)?;
+                finite_in(
+                    "mounting.pitch_deg",
+                    m.pitch_deg.unwrap_or(0.0),
+                    -10.0,
+                    10.0,
+                )?;
             }
-            _ => return Err(SimError::invalid("mounting", "give exactly one of `world_from_rotation` or `position_m`")),
+            _ => {
+                return Err(SimError::invalid(
+                    "mounting",
+                    "give exactly one of `world_from_rotation` or `position_m`",
+                ))
+            }
         }
         let r = &self.range;
         finite_in("range.sigma_m", r.sigma_m, 0.0, 1.0)?;
         finite_in("range.bias_m", r.bias_m, -1.0, 1.0)?;
-        finite_in("range.bias_slope_m_per_deg", r.bias_slope_m_per_deg, -0.01, 0.01)?;
+        finite_in(
+            "range.bias_slope_m_per_deg",
+            r.bias_slope_m_per_deg,
+            -0.01,
+            0.01,
+        )?;
         finite_in("range.max_range_m", r.max_range_m, 0.1, 65.0)?;
         finite_in("range.min_range_m", r.min_range_m, 0.0, r.max_range_m)?;
         finite_in("range.dropout_fraction", r.dropout_fraction, 0.0, 1.0)?;
         finite_in("range.dust_fraction", r.dust_fraction, 0.0, 1.0)?;
         finite_in("range.dust_range_m[0]", r.dust_range_m[0], 0.0, 65.0)?;
-        finite_in("range.dust_range_m[1]", r.dust_range_m[1], r.dust_range_m[0], 65.0)?;
+        finite_in(
+            "range.dust_range_m[1]",
+            r.dust_range_m[1],
+            r.dust_range_m[0],
+            65.0,
+        )?;
         if self.objects.is_empty() {
             return Err(SimError::invalid("objects", "the scene is empty"));
         }
@@ -595,7 +674,9 @@ impl Scene {
                 Object::CalibrationTarget(t) => {
                     targets += 1;
                     for (name, b) in [("x_board", &t.x_board), ("y_board", &t.y_board)] {
-                        let f = |field: &str| format!("objects[{k}] (calibration_target).{name}.{field}");
+                        let f = |field: &str| {
+                            format!("objects[{k}] (calibration_target).{name}.{field}")
+                        };
                         finite_in(&f("start_m"), b.start_m, -100.0, 100.0)?;
                         finite_in(&f("width_m"), b.width_m, 0.05, 100.0)?;
                         finite_in(&f("height_m"), b.height_m, 0.05, 100.0)?;
@@ -608,15 +689,33 @@ impl Scene {
                 Object::Truck(t) => t.validate(&format!("objects[{k}] (truck)"))?,
                 Object::Box(b) => {
                     for i in 0..3 {
-                        finite_in(&format!("objects[{k}] (box).centre_m[{i}]"), b.centre_m[i], -1e3, 1e3)?;
-                        finite_in(&format!("objects[{k}] (box).size_m[{i}]"), b.size_m[i], 1e-4, 1e3)?;
+                        finite_in(
+                            &format!("objects[{k}] (box).centre_m[{i}]"),
+                            b.centre_m[i],
+                            -1e3,
+                            1e3,
+                        )?;
+                        finite_in(
+                            &format!("objects[{k}] (box).size_m[{i}]"),
+                            b.size_m[i],
+                            1e-4,
+                            1e3,
+                        )?;
                     }
-                    finite_in(&format!("objects[{k}] (box).yaw_deg"), b.yaw_deg, -360.0, 360.0)?;
+                    finite_in(
+                        &format!("objects[{k}] (box).yaw_deg"),
+                        b.yaw_deg,
+                        -360.0,
+                        360.0,
+                    )?;
                 }
             }
         }
         if targets > 1 {
-            return Err(SimError::invalid("objects", "more than one calibration_target"));
+            return Err(SimError::invalid(
+                "objects",
+                "more than one calibration_target",
+            ));
         }
         // Geometry-level checks (sensor side of the target, sensor outside every solid).
         crate::world::World::build(self)?;
@@ -627,10 +726,16 @@ impl Scene {
 /// Checks that `value` is finite and within [lo, hi].
 pub(crate) fn finite_in(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), SimError> {
     if !value.is_finite() {
-        return Err(SimError::invalid(field, format!("{value} is not a finite number")));
+        return Err(SimError::invalid(
+            field,
+            format!("{value} is not a finite number"),
+        ));
     }
     if value < lo || value > hi {
-        return Err(SimError::invalid(field, format!("{value} is outside [{lo}, {hi}]")));
+        return Err(SimError::invalid(
+            field,
+            format!("{value} is outside [{lo}, {hi}]"),
+        ));
     }
     Ok(())
 }

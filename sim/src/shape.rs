@@ -12,10 +12,19 @@ pub enum Shape {
     Plane { normal: Vector3<f64>, offset: f64 },
     /// A box: `local = rows * (p - centre)` lies within `±half` on every axis. `rows` holds the
     /// box's three unit axes as rows (a rotation, scene to box).
-    Box { centre: Vector3<f64>, rows: Matrix3<f64>, half: Vector3<f64> },
+    Box {
+        centre: Vector3<f64>,
+        rows: Matrix3<f64>,
+        half: Vector3<f64>,
+    },
     /// A cylinder around the local z axis (`rows` as for the box), radius `radius`, from
     /// local z = -half_length to +half_length, closed by flat caps.
-    Cylinder { centre: Vector3<f64>, rows: Matrix3<f64>, radius: f64, half_length: f64 },
+    Cylinder {
+        centre: Vector3<f64>,
+        rows: Matrix3<f64>,
+        radius: f64,
+        half_length: f64,
+    },
 }
 
 /// Rays never hit anything closer than this to their origin (metres): the scanner's window.
@@ -25,7 +34,11 @@ impl Shape {
     /// An oriented box from its centre, its axes (unit, orthogonal; as columns of `axes`) and
     /// its full size along them.
     pub fn oriented_box(centre: Vector3<f64>, axes: Matrix3<f64>, size: Vector3<f64>) -> Shape {
-        Shape::Box { centre, rows: axes.transpose(), half: size * 0.5 }
+        Shape::Box {
+            centre,
+            rows: axes.transpose(),
+            half: size * 0.5,
+        }
     }
 
     /// Distance along the ray `origin + t * dir` (`dir` unit) to the first surface point with
@@ -46,10 +59,16 @@ impl Shape {
                 let d = rows * dir;
                 slab_interval(&o, &d, half).and_then(|(near, far)| first_positive(near, far))
             }
-            Shape::Cylinder { centre, rows, radius, half_length } => {
+            Shape::Cylinder {
+                centre,
+                rows,
+                radius,
+                half_length,
+            } => {
                 let o = rows * (origin - centre);
                 let d = rows * dir;
-                cylinder_interval(&o, &d, *radius, *half_length).and_then(|(near, far)| first_positive(near, far))
+                cylinder_interval(&o, &d, *radius, *half_length)
+                    .and_then(|(near, far)| first_positive(near, far))
             }
         }
     }
@@ -63,7 +82,12 @@ impl Shape {
                 let outside = q.map(|v| v.max(0.0)).norm();
                 outside + q.max().min(0.0)
             }
-            Shape::Cylinder { centre, rows, radius, half_length } => {
+            Shape::Cylinder {
+                centre,
+                rows,
+                radius,
+                half_length,
+            } => {
                 let l = rows * (p - centre);
                 let radial = (l.x * l.x + l.y * l.y).sqrt() - radius;
                 let axial = l.z.abs() - half_length;
@@ -112,7 +136,12 @@ fn slab_interval(o: &Vector3<f64>, d: &Vector3<f64>, half: &Vector3<f64>) -> Opt
 }
 
 /// Entry and exit distances of a ray through the capped cylinder around local z.
-fn cylinder_interval(o: &Vector3<f64>, d: &Vector3<f64>, radius: f64, half_length: f64) -> Option<(f64, f64)> {
+fn cylinder_interval(
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    radius: f64,
+    half_length: f64,
+) -> Option<(f64, f64)> {
     // Interval inside the infinite cylinder x^2 + y^2 <= radius^2.
     let a = d.x * d.x + d.y * d.y;
     let c = o.x * o.x + o.y * o.y - radius * radius;
@@ -182,7 +211,10 @@ mod tests {
 
     #[test]
     fn plane_hit_lies_on_the_plane_and_rays_away_miss() {
-        let ground = Shape::Plane { normal: Vector3::z(), offset: 0.0 };
+        let ground = Shape::Plane {
+            normal: Vector3::z(),
+            offset: 0.0,
+        };
         let o = Vector3::new(1.0, 2.0, 3.0);
         let d = unit(0.3, -0.2, -1.0);
         let t = ground.intersect(&o, &d).unwrap();
@@ -194,7 +226,11 @@ mod tests {
     #[test]
     fn rotated_box_entry_point_is_on_its_surface() {
         let axes = rot_z(0.4) * rot_x(0.1);
-        let b = Shape::oriented_box(Vector3::new(3.0, 1.0, 0.5), axes, Vector3::new(2.0, 0.5, 1.0));
+        let b = Shape::oriented_box(
+            Vector3::new(3.0, 1.0, 0.5),
+            axes,
+            Vector3::new(2.0, 0.5, 1.0),
+        );
         let o = Vector3::new(0.0, 0.0, 2.0);
         let d = (Vector3::new(3.0, 1.0, 0.5) - o).normalize();
         let t = b.intersect(&o, &d).unwrap();
@@ -214,7 +250,12 @@ mod tests {
     fn cylinder_side_and_cap_hits() {
         // A wheel: axis along scene y, radius 0.5, width 0.3, centre at z = 0.5.
         let rows = rot_x(std::f64::consts::FRAC_PI_2).transpose();
-        let wheel = Shape::Cylinder { centre: Vector3::new(0.0, 0.0, 0.5), rows, radius: 0.5, half_length: 0.15 };
+        let wheel = Shape::Cylinder {
+            centre: Vector3::new(0.0, 0.0, 0.5),
+            rows,
+            radius: 0.5,
+            half_length: 0.15,
+        };
         // From the side (along x): hits the tread at x = -0.5.
         let o = Vector3::new(-3.0, 0.0, 0.5);
         let t = wheel.intersect(&o, &Vector3::x()).unwrap();
@@ -234,6 +275,8 @@ mod tests {
             }
         }
         // Misses above.
-        assert!(wheel.intersect(&Vector3::new(-3.0, 0.0, 1.2), &Vector3::x()).is_none());
+        assert!(wheel
+            .intersect(&Vector3::new(-3.0, 0.0, 1.2), &Vector3::x())
+            .is_none());
     }
 }

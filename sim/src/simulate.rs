@@ -21,7 +21,9 @@ use rayon::prelude::*;
 
 use crate::error::SimError;
 use crate::scene::{Object, RssiChannel, Scene, TelegramEncoder};
-use crate::truth::{BedTruth, Counts, EncoderTruth, PlaneTruth, PlatformTruth, SensorTruth, TargetTruth, Truth};
+use crate::truth::{
+    BedTruth, Counts, EncoderTruth, PlaneTruth, PlatformTruth, SensorTruth, TargetTruth, Truth,
+};
 use crate::world::{Plane, World};
 
 /// Per-beam truth, telegram-major (`index = telegram * beams_per_scan + beam`).
@@ -69,7 +71,9 @@ pub struct Motion {
 impl Motion {
     pub fn new(scene: &Scene) -> Motion {
         let p = &scene.platform;
-        let (a, per, ph) = p.ripple.as_ref().map_or((0.0, 1.0, 0.0), |r| (r.amplitude_deg_s, r.period_s, r.phase_deg.to_radians()));
+        let (a, per, ph) = p.ripple.as_ref().map_or((0.0, 1.0, 0.0), |r| {
+            (r.amplitude_deg_s, r.period_s, r.phase_deg.to_radians())
+        });
         Motion {
             t0_s: scene.sensor.first_stamp_us as f64 * 1e-6,
             start_deg: p.start_angle_deg,
@@ -87,7 +91,8 @@ impl Motion {
         let mut alpha = self.start_deg + self.rate_deg_s * tau;
         if self.ripple_amplitude_deg_s != 0.0 {
             let w = std::f64::consts::TAU / self.ripple_period_s;
-            alpha += self.ripple_amplitude_deg_s / w * (self.ripple_phase_rad.cos() - (w * tau + self.ripple_phase_rad).cos());
+            alpha += self.ripple_amplitude_deg_s / w
+                * (self.ripple_phase_rad.cos() - (w * tau + self.ripple_phase_rad).cos());
         }
         alpha
     }
@@ -140,7 +145,10 @@ pub fn simulate(scene: &Scene) -> Result<Simulation, SimError> {
         motion: Motion::new(scene),
         rot: mount.fixed_view::<3, 3>(0, 0).into_owned(),
         trans: mount.fixed_view::<3, 1>(0, 3).into_owned(),
-        cos_sin_theta: theta_deg.iter().map(|t| (t.to_radians().cos(), t.to_radians().sin())).collect(),
+        cos_sin_theta: theta_deg
+            .iter()
+            .map(|t| (t.to_radians().cos(), t.to_radians().sin()))
+            .collect(),
         theta_deg,
         period_us,
         dt_s: step_deg / 360.0 * period_us as f64 * 1e-6,
@@ -149,7 +157,10 @@ pub fn simulate(scene: &Scene) -> Result<Simulation, SimError> {
     let duration = scene.duration_s();
     let n_scans = ((duration * 1e6 / period_us as f64).ceil() as usize).max(1);
 
-    let scans: Vec<ScanOut> = (0..n_scans).into_par_iter().map(|k| simulate_scan(&setup, k)).collect::<Result<_, _>>()?;
+    let scans: Vec<ScanOut> = (0..n_scans)
+        .into_par_iter()
+        .map(|k| simulate_scan(&setup, k))
+        .collect::<Result<_, _>>()?;
 
     let mut capture = Vec::with_capacity(scans.iter().map(|s| s.bytes.len()).sum());
     let total = n_scans * n_beams;
@@ -161,7 +172,10 @@ pub fn simulate(scene: &Scene) -> Result<Simulation, SimError> {
         alpha_deg: Vec::with_capacity(total),
         time_s: Vec::with_capacity(total),
     };
-    let mut counts = Counts { telegrams: n_scans, ..Counts::default() };
+    let mut counts = Counts {
+        telegrams: n_scans,
+        ..Counts::default()
+    };
     for s in scans {
         capture.extend_from_slice(&s.bytes);
         beams.true_range_m.extend_from_slice(&s.true_range_m);
@@ -179,9 +193,20 @@ pub fn simulate(scene: &Scene) -> Result<Simulation, SimError> {
         }
     }
     let last_beam_s = beams.time_s.last().copied().unwrap_or(setup.motion.t0_s);
-    let encoder_csv = scene.platform.encoder.csv.as_ref().map(|c| encoder_log(&setup, c, last_beam_s));
+    let encoder_csv = scene
+        .platform
+        .encoder
+        .csv
+        .as_ref()
+        .map(|c| encoder_log(&setup, c, last_beam_s));
     let truth = truth(&setup, counts, n_scans, last_beam_s)?;
-    Ok(Simulation { capture, encoder_csv, truth, beams, scene_yaml: scene.to_yaml_string() })
+    Ok(Simulation {
+        capture,
+        encoder_csv,
+        truth,
+        beams,
+        scene_yaml: scene.to_yaml_string(),
+    })
 }
 
 fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
@@ -200,7 +225,10 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
         object: Vec::with_capacity(n),
         alpha_deg: Vec::with_capacity(n),
         time_s: Vec::with_capacity(n),
-        counts: Counts { beams: n, ..Counts::default() },
+        counts: Counts {
+            beams: n,
+            ..Counts::default()
+        },
     };
     let mut dist = Vec::with_capacity(n);
     let mut rssi = Vec::with_capacity(n);
@@ -222,20 +250,28 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
         if u_drop < range.dropout_fraction {
             out.counts.no_echo_dropout += 1;
         } else {
-            let dust_range = range.dust_range_m[0] + u_dust_range * (range.dust_range_m[1] - range.dust_range_m[0]);
-            if u_dust < range.dust_fraction && !(true_range <= dust_range) {
+            let dust_range = range.dust_range_m[0]
+                + u_dust_range * (range.dust_range_m[1] - range.dust_range_m[0]);
+            // Dust only shows when it is in front of the surface (or nothing is hit).
+            let dust_in_front = true_range.is_nan() || dust_range < true_range;
+            if u_dust < range.dust_fraction && dust_in_front {
                 raw = quantise_mm(dust_range);
                 value = range.dust_rssi;
                 label = labels::NOISE;
                 out.counts.dust += 1;
-            } else if let Some((d, p)) = hit.filter(|(d, _)| *d <= range.max_range_m && *d >= range.min_range_m) {
+            } else if let Some((d, p)) =
+                hit.filter(|(d, _)| *d <= range.max_range_m && *d >= range.min_range_m)
+            {
                 let measured = d + range.bias_at(s.theta_deg[i]) + range.sigma_m * gauss;
                 raw = quantise_mm(measured);
                 let prim = &s.world.primitives[p];
                 value = prim.rssi;
                 label = prim.label;
                 object = prim.object;
-                *out.counts.by_label.entry(labels::name(label).unwrap_or("other").to_string()).or_default() += 1;
+                *out.counts
+                    .by_label
+                    .entry(labels::name(label).unwrap_or("other").to_string())
+                    .or_default() += 1;
             } else {
                 out.counts.no_echo_out_of_range += 1;
             }
@@ -254,8 +290,11 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
         out.alpha_deg.push(alpha);
         out.time_s.push(t);
     }
-    out.bytes = bedscan_sick::encode_scan(&telegram(s, k, stamp_us, dist, rssi), scene.sensor.dialect.dialect())
-        .map_err(|e| SimError::invalid("sensor", format!("telegram {k} cannot be encoded: {e}")))?;
+    out.bytes = bedscan_sick::encode_scan(
+        &telegram(s, k, stamp_us, dist, rssi),
+        scene.sensor.dialect.dialect(),
+    )
+    .map_err(|e| SimError::invalid("sensor", format!("telegram {k} cannot be encoded: {e}")))?;
     Ok(out)
 }
 
@@ -277,7 +316,7 @@ fn telegram(s: &Setup, k: usize, stamp_us: u64, dist: Vec<u16>, rssi: Vec<u16>) 
         data,
     };
     let raw_stamp = stamp_us as u32; // the device's u32 counter wraps
-    // The scanner sends a scan once its 270 deg are measured.
+                                     // The scanner sends a scan once its 270 deg are measured.
     let sweep_us = (s.cos_sin_theta.len() as f64 * s.dt_s * 1e6).round() as u32;
     let encoders = s
         .scene
@@ -287,7 +326,10 @@ fn telegram(s: &Setup, k: usize, stamp_us: u64, dist: Vec<u16>, rssi: Vec<u16>) 
         .as_ref()
         .map(|enc| {
             let alpha = s.motion.alpha_deg(stamp_us as f64 * 1e-6);
-            vec![Encoder { position: ticks_at(enc, alpha) as u32, speed: 0 }]
+            vec![Encoder {
+                position: ticks_at(enc, alpha) as u32,
+                speed: 0,
+            }]
         })
         .unwrap_or_default();
     let mut channels_16bit = vec![channel("DIST1", dist)];
@@ -295,32 +337,24 @@ fn telegram(s: &Setup, k: usize, stamp_us: u64, dist: Vec<u16>, rssi: Vec<u16>) 
     match sensor.rssi_channel {
         RssiChannel::None => {}
         RssiChannel::Bits16 => channels_16bit.push(channel("RSSI1", rssi)),
-        RssiChannel::Bits8 => channels_8bit.push(channel("RSSI1", rssi.into_iter().map(|v| v.min(255)).collect())),
+        RssiChannel::Bits8 => channels_8bit.push(channel(
+            "RSSI1",
+            rssi.into_iter().map(|v| v.min(255)).collect(),
+        )),
     }
     let counter = sensor.first_scan_counter.wrapping_add(k as u16);
     ScanData {
-        command_type: "sSN".to_string(),
-        version: 1,
-        device_number: 1,
         serial_number: sensor.serial_number,
-        device_status: [0, 0],
         telegram_counter: counter,
         scan_counter: counter,
         time_since_startup_us: raw_stamp,
         time_of_transmission_us: raw_stamp.wrapping_add(sweep_us + 1000),
-        digital_inputs: [0, 0],
-        digital_outputs: [0, 0],
-        reserved_a: 0,
         scan_frequency: (mode.scan_frequency_hz() * 100.0).round() as u32,
         measurement_frequency: (mode.measurement_frequency_hz() / 100.0).round() as u32,
         encoders,
         channels_16bit,
         channels_8bit,
-        position: None,
-        name: None,
-        comment: None,
-        time: None,
-        event: None,
+        ..ScanData::lms1xx_template()
     }
 }
 
@@ -328,7 +362,8 @@ fn telegram(s: &Setup, k: usize, stamp_us: u64, dist: Vec<u16>, rssi: Vec<u16>) 
 /// beyond each end, so deskew never needs to extrapolate).
 fn encoder_log(s: &Setup, c: &crate::scene::CsvEncoder, last_beam_s: f64) -> String {
     let step_us = ((1e6 / c.sample_rate_hz).round() as i64).max(1);
-    let first_beam_us = s.scene.sensor.first_stamp_us as i64 + (s.scene.sensor.time_offset_s * 1e6).floor() as i64;
+    let first_beam_us =
+        s.scene.sensor.first_stamp_us as i64 + (s.scene.sensor.time_offset_s * 1e6).floor() as i64;
     let start = (first_beam_us - step_us).max(0);
     let end = (last_beam_s * 1e6).ceil() as i64 + step_us;
     let mut out = String::with_capacity(((end - start) / step_us) as usize * 24 + 32);
@@ -360,7 +395,10 @@ fn transform_plane(plane: &Plane, b_from_a: &Matrix4<f64>) -> PlaneTruth {
     let rot = b_from_a.fixed_view::<3, 3>(0, 0);
     let t = b_from_a.fixed_view::<3, 1>(0, 3);
     let n = rot * plane.normal;
-    PlaneTruth { normal: [n.x, n.y, n.z], offset_m: plane.offset + n.dot(&t) }
+    PlaneTruth {
+        normal: [n.x, n.y, n.z],
+        offset_m: plane.offset + n.dot(&t),
+    }
 }
 
 fn truth(s: &Setup, counts: Counts, n_scans: usize, last_beam_s: f64) -> Result<Truth, SimError> {
@@ -377,7 +415,12 @@ fn truth(s: &Setup, counts: Counts, n_scans: usize, last_beam_s: f64) -> Result<
             planes_r: planes.map(|p| transform_plane(&p, &rotation_from_scene)),
             planes_w: planes.map(|p| transform_plane(&p, &world_from_scene)),
             origin_r_m: [o2.x, o2.y, o2.z],
-            board_angle_deg: planes[1].normal.dot(&planes[2].normal).abs().acos().to_degrees(),
+            board_angle_deg: planes[1]
+                .normal
+                .dot(&planes[2].normal)
+                .abs()
+                .acos()
+                .to_degrees(),
         }
     });
     let mut beds = Vec::new();
@@ -401,7 +444,10 @@ fn truth(s: &Setup, counts: Counts, n_scans: usize, last_beam_s: f64) -> Result<
             };
             beds.push(BedTruth {
                 figures,
-                truck_kind: serde_json::to_value(t.kind).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default(),
+                truck_kind: serde_json::to_value(t.kind)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default(),
                 wall_heights_mm: geom.wall_heights_m.map(|h| h * 1000.0),
                 forward_w: [forward.x, forward.y, forward.z],
                 object: k,
@@ -444,7 +490,10 @@ fn truth(s: &Setup, counts: Counts, n_scans: usize, last_beam_s: f64) -> Result<
             scan_frequency_hz: 1e6 / s.period_us as f64,
             scan_period_us: s.period_us as u32,
             measurement_frequency_hz: mode.measurement_frequency_hz(),
-            dialect: serde_json::to_value(sensor.dialect).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default(),
+            dialect: serde_json::to_value(sensor.dialect)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
             r_m: sensor.r_m,
             time_offset_s: sensor.time_offset_s,
             first_stamp_us: sensor.first_stamp_us,
@@ -494,12 +543,14 @@ impl Simulation {
     /// Writes `DIR/capture.cola`, `DIR/encoder.csv` (csv encoder only), `DIR/truth.json` and
     /// `DIR/scene.yaml`, each atomically.
     pub fn write_dir(&self, dir: &Path) -> Result<(), SimError> {
-        std::fs::create_dir_all(dir).map_err(|e| SimError::file(dir, format!("cannot create directory: {e}")))?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| SimError::file(dir, format!("cannot create directory: {e}")))?;
         write_bytes_atomic(&dir.join("capture.cola"), &self.capture)?;
         if let Some(csv) = &self.encoder_csv {
             write_bytes_atomic(&dir.join("encoder.csv"), csv.as_bytes())?;
         }
-        let truth = serde_json::to_string_pretty(&self.truth).map_err(|e| SimError::file(dir.join("truth.json"), e))?;
+        let truth = serde_json::to_string_pretty(&self.truth)
+            .map_err(|e| SimError::file(dir.join("truth.json"), e))?;
         write_bytes_atomic(&dir.join("truth.json"), truth.as_bytes())?;
         write_bytes_atomic(&dir.join("scene.yaml"), self.scene_yaml.as_bytes())?;
         Ok(())

@@ -192,9 +192,16 @@ impl TryFrom<TruckFile> for Truck {
             for (k, v) in overrides {
                 merged.insert(k, v);
             }
-            dims = serde_yaml_ng::from_value(serde_yaml_ng::Value::Mapping(merged)).map_err(|e| format!("dims: {e}"))?;
+            dims = serde_yaml_ng::from_value(serde_yaml_ng::Value::Mapping(merged))
+                .map_err(|e| format!("dims: {e}"))?;
         }
-        Ok(Truck { kind: f.kind, centre_m: f.centre_m, corner_a_m: f.corner_a_m, heading_deg: f.heading_deg, dims })
+        Ok(Truck {
+            kind: f.kind,
+            centre_m: f.centre_m,
+            corner_a_m: f.corner_a_m,
+            heading_deg: f.heading_deg,
+            dims,
+        })
     }
 }
 
@@ -213,7 +220,13 @@ pub struct BedGeometry {
 impl Truck {
     /// A truck of a preset type at a ground position, facing `heading_deg`.
     pub fn preset(kind: TruckKind, centre_m: [f64; 2], heading_deg: f64) -> Truck {
-        Truck { kind, centre_m: Some(centre_m), corner_a_m: None, heading_deg, dims: TruckDims::preset(kind) }
+        Truck {
+            kind,
+            centre_m: Some(centre_m),
+            corner_a_m: None,
+            heading_deg,
+            dims: TruckDims::preset(kind),
+        }
     }
 
     /// Truck frame to scene frame: rotation and the origin.
@@ -238,7 +251,12 @@ impl Truck {
                 finite_in(&f("position[0]"), p[0], -1e3, 1e3)?;
                 finite_in(&f("position[1]"), p[1], -1e3, 1e3)?;
             }
-            _ => return Err(SimError::invalid(at, "give exactly one of `centre_m` or `corner_a_m`")),
+            _ => {
+                return Err(SimError::invalid(
+                    at,
+                    "give exactly one of `centre_m` or `corner_a_m`",
+                ))
+            }
         }
         finite_in(&f("heading_deg"), self.heading_deg, -720.0, 720.0)?;
         let d = &self.dims;
@@ -247,25 +265,48 @@ impl Truck {
         finite_in(&f("dims.board_height_m"), d.board_height_m, 0.02, 5.0)?;
         finite_in(&f("dims.board_thickness_m"), d.board_thickness_m, 1e-3, 0.5)?;
         finite_in(&f("dims.floor_height_m"), d.floor_height_m, 0.0, 5.0)?;
-        finite_in(&f("dims.floor_thickness_m"), d.floor_thickness_m, 0.0, d.floor_height_m)?;
+        finite_in(
+            &f("dims.floor_thickness_m"),
+            d.floor_thickness_m,
+            0.0,
+            d.floor_height_m,
+        )?;
         if d.floor_height_m > 0.0 && d.floor_thickness_m <= 0.0 {
-            return Err(SimError::invalid(f("dims.floor_thickness_m"), "a raised floor needs a thickness > 0"));
+            return Err(SimError::invalid(
+                f("dims.floor_thickness_m"),
+                "a raised floor needs a thickness > 0",
+            ));
         }
         finite_in(&f("dims.cab_gap_m"), d.cab_gap_m, 0.0, 5.0)?;
         finite_in(&f("dims.cab_length_m"), d.cab_length_m, 0.0, 10.0)?;
         if d.cab_length_m > 0.0 {
             finite_in(&f("dims.cab_width_m"), d.cab_width_m, 0.1, 5.0)?;
             finite_in(&f("dims.cab_bottom_m"), d.cab_bottom_m, 0.0, 5.0)?;
-            finite_in(&f("dims.cab_height_m"), d.cab_height_m, d.cab_bottom_m + 0.1, 6.0)?;
+            finite_in(
+                &f("dims.cab_height_m"),
+                d.cab_height_m,
+                d.cab_bottom_m + 0.1,
+                6.0,
+            )?;
         }
         finite_in(&f("dims.chassis_width_m"), d.chassis_width_m, 0.0, 5.0)?;
         if d.chassis_width_m > 0.0 {
-            finite_in(&f("dims.chassis_depth_m"), d.chassis_depth_m, 0.01, d.floor_height_m - d.floor_thickness_m)?;
+            finite_in(
+                &f("dims.chassis_depth_m"),
+                d.chassis_depth_m,
+                0.01,
+                d.floor_height_m - d.floor_thickness_m,
+            )?;
         }
         if !d.axles_m.is_empty() {
             finite_in(&f("dims.wheel_radius_m"), d.wheel_radius_m, 0.05, 2.0)?;
             finite_in(&f("dims.wheel_width_m"), d.wheel_width_m, 0.02, 2.0)?;
-            finite_in(&f("dims.wheel_track_m"), d.wheel_track_m, d.wheel_width_m, 5.0)?;
+            finite_in(
+                &f("dims.wheel_track_m"),
+                d.wheel_track_m,
+                d.wheel_width_m,
+                5.0,
+            )?;
             for (k, a) in d.axles_m.iter().enumerate() {
                 finite_in(&f(&format!("dims.axles_m[{k}]")), *a, -30.0, 30.0)?;
             }
@@ -277,38 +318,87 @@ impl Truck {
     pub(crate) fn primitives(&self, object: u16) -> Vec<Primitive> {
         let d = &self.dims;
         let (rot, origin) = self.pose();
-        let (l2, w2, t) = (d.inner_length_m / 2.0, d.inner_width_m / 2.0, d.board_thickness_m);
+        let (l2, w2, t) = (
+            d.inner_length_m / 2.0,
+            d.inner_width_m / 2.0,
+            d.board_thickness_m,
+        );
         let (floor, top) = (d.floor_height_m, d.floor_height_m + d.board_height_m);
         let mut out = Vec::new();
         // A box given by its min/max corners in the truck frame.
         let mut add_box = |min: [f64; 3], max: [f64; 3], label: u8, rssi: u16| {
             let (min, max) = (Vector3::from(min), Vector3::from(max));
             let centre = origin + rot * ((min + max) * 0.5);
-            out.push(Primitive { shape: Shape::oriented_box(centre, rot, max - min), label, rssi, object });
+            out.push(Primitive {
+                shape: Shape::oriented_box(centre, rot, max - min),
+                label,
+                rssi,
+                object,
+            });
         };
         // Front and rear boards span the full outer width; the side boards fit between them.
-        add_box([l2, -w2 - t, floor], [l2 + t, w2 + t, top], labels::WALL_FRONT, d.rssi_boards);
-        add_box([-l2 - t, -w2 - t, floor], [-l2, w2 + t, top], labels::WALL_REAR, d.rssi_boards);
-        add_box([-l2, w2, floor], [l2, w2 + t, top], labels::WALL_LEFT, d.rssi_boards);
-        add_box([-l2, -w2 - t, floor], [l2, -w2, top], labels::WALL_RIGHT, d.rssi_boards);
+        add_box(
+            [l2, -w2 - t, floor],
+            [l2 + t, w2 + t, top],
+            labels::WALL_FRONT,
+            d.rssi_boards,
+        );
+        add_box(
+            [-l2 - t, -w2 - t, floor],
+            [-l2, w2 + t, top],
+            labels::WALL_REAR,
+            d.rssi_boards,
+        );
+        add_box(
+            [-l2, w2, floor],
+            [l2, w2 + t, top],
+            labels::WALL_LEFT,
+            d.rssi_boards,
+        );
+        add_box(
+            [-l2, -w2 - t, floor],
+            [l2, -w2, top],
+            labels::WALL_RIGHT,
+            d.rssi_boards,
+        );
         if d.floor_thickness_m > 0.0 {
-            add_box([-l2 - t, -w2 - t, floor - d.floor_thickness_m], [l2 + t, w2 + t, floor], labels::BED_FLOOR, d.rssi_floor);
+            add_box(
+                [-l2 - t, -w2 - t, floor - d.floor_thickness_m],
+                [l2 + t, w2 + t, floor],
+                labels::BED_FLOOR,
+                d.rssi_floor,
+            );
         }
         let cab_front = l2 + t + d.cab_gap_m + d.cab_length_m;
         if d.cab_length_m > 0.0 {
             let cw = d.cab_width_m / 2.0;
-            add_box([l2 + t + d.cab_gap_m, -cw, d.cab_bottom_m], [cab_front, cw, d.cab_height_m], labels::CAB, d.rssi_body);
+            add_box(
+                [l2 + t + d.cab_gap_m, -cw, d.cab_bottom_m],
+                [cab_front, cw, d.cab_height_m],
+                labels::CAB,
+                d.rssi_body,
+            );
         }
         if d.chassis_width_m > 0.0 {
             let (cw, under) = (d.chassis_width_m / 2.0, floor - d.floor_thickness_m);
-            let front = if d.cab_length_m > 0.0 { cab_front } else { l2 + t };
-            add_box([-l2 - t, -cw, under - d.chassis_depth_m], [front, cw, under], labels::OTHER, d.rssi_body);
+            let front = if d.cab_length_m > 0.0 {
+                cab_front
+            } else {
+                l2 + t
+            };
+            add_box(
+                [-l2 - t, -cw, under - d.chassis_depth_m],
+                [front, cw, under],
+                labels::OTHER,
+                d.rssi_body,
+            );
         }
         // Wheels: cylinders with their axis along the truck's y.
         let wheel_rows = (rot * rot_x(std::f64::consts::FRAC_PI_2)).transpose();
         for &axle in &d.axles_m {
             for side in [1.0, -1.0] {
-                let centre = origin + rot * Vector3::new(axle, side * d.wheel_track_m / 2.0, d.wheel_radius_m);
+                let centre = origin
+                    + rot * Vector3::new(axle, side * d.wheel_track_m / 2.0, d.wheel_radius_m);
                 out.push(Primitive {
                     shape: Shape::Cylinder {
                         centre,
@@ -329,10 +419,19 @@ impl Truck {
     pub fn bed_geometry(&self) -> BedGeometry {
         let d = &self.dims;
         let (rot, origin) = self.pose();
-        let (l2, w2, z) = (d.inner_length_m / 2.0, d.inner_width_m / 2.0, d.floor_height_m);
+        let (l2, w2, z) = (
+            d.inner_length_m / 2.0,
+            d.inner_width_m / 2.0,
+            d.floor_height_m,
+        );
         let corner = |x: f64, y: f64| origin + rot * Vector3::new(x, y, z);
         BedGeometry {
-            corners: [corner(l2, w2), corner(-l2, w2), corner(-l2, -w2), corner(l2, -w2)],
+            corners: [
+                corner(l2, w2),
+                corner(-l2, w2),
+                corner(-l2, -w2),
+                corner(l2, -w2),
+            ],
             forward: rot * Vector3::x(),
             up: rot * Vector3::z(),
             // Every board's top is the same height above the floor's top face.
@@ -364,9 +463,19 @@ mod tests {
         let bed = t.bed_geometry();
         // Every inner corner lies on the floor (or ground) and on two board surfaces.
         for c in bed.corners {
-            let on: Vec<u8> = prims.iter().filter(|p| p.shape.signed_distance(&c).abs() < 1e-12).map(|p| p.label).collect();
+            let on: Vec<u8> = prims
+                .iter()
+                .filter(|p| p.shape.signed_distance(&c).abs() < 1e-12)
+                .map(|p| p.label)
+                .collect();
             assert!(on.contains(&labels::BED_FLOOR), "{on:?}");
-            assert_eq!(on.iter().filter(|l| (labels::WALL_FRONT..=labels::WALL_RIGHT).contains(l)).count(), 2, "{on:?}");
+            assert_eq!(
+                on.iter()
+                    .filter(|l| (labels::WALL_FRONT..=labels::WALL_RIGHT).contains(l))
+                    .count(),
+                2,
+                "{on:?}"
+            );
         }
     }
 }

@@ -150,7 +150,17 @@ pub struct BedTruth {
 impl Truth {
     /// Reads a truth.json.
     pub fn load(path: &Path) -> Result<Truth, SimError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SimError::file(path, format!("cannot read truth: {e}")))?;
-        serde_json::from_str(&text).map_err(|e| SimError::file(path, format!("not a truth.json: line {} column {}: {e}", e.line(), e.column())))
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| SimError::file(path, format!("cannot read truth: {e}")))?;
+        serde_json::from_str(&text).map_err(|e| {
+            SimError::file(
+                path,
+                format!(
+                    "not a truth.json: line {} column {}: {e}",
+                    e.line(),
+                    e.column()
+                ),
+            )
+        })
     }
 }

@@ -52,7 +52,10 @@ impl World {
             let id = k as u16;
             match object {
                 Object::Ground(g) => primitives.push(Primitive {
-                    shape: Shape::Plane { normal: Vector3::z(), offset: 0.0 },
+                    shape: Shape::Plane {
+                        normal: Vector3::z(),
+                        offset: 0.0,
+                    },
                     label: labels::GROUND,
                     rssi: g.rssi,
                     object: id,
@@ -61,12 +64,21 @@ impl World {
                     let (planes, boards) = target_geometry(t, &sensor, k)?;
                     calibration_planes = Some(planes);
                     for shape in boards {
-                        primitives.push(Primitive { shape, label: labels::OTHER, rssi: t.rssi, object: id });
+                        primitives.push(Primitive {
+                            shape,
+                            label: labels::OTHER,
+                            rssi: t.rssi,
+                            object: id,
+                        });
                     }
                 }
                 Object::Truck(t) => primitives.extend(t.primitives(id)),
                 Object::Box(b) => primitives.push(Primitive {
-                    shape: Shape::oriented_box(Vector3::from(b.centre_m), rot_z(b.yaw_deg.to_radians()), Vector3::from(b.size_m)),
+                    shape: Shape::oriented_box(
+                        Vector3::from(b.centre_m),
+                        rot_z(b.yaw_deg.to_radians()),
+                        Vector3::from(b.size_m),
+                    ),
                     label: b.label,
                     rssi: b.rssi,
                     object: id,
@@ -74,7 +86,13 @@ impl World {
             }
         }
         if sensor.z <= 0.0 {
-            return Err(SimError::invalid("mounting", format!("the rotation centre is at z = {:.3} m, not above the ground", sensor.z)));
+            return Err(SimError::invalid(
+                "mounting",
+                format!(
+                    "the rotation centre is at z = {:.3} m, not above the ground",
+                    sensor.z
+                ),
+            ));
         }
         for p in &primitives {
             if !matches!(p.shape, Shape::Plane { .. }) && p.shape.signed_distance(&sensor) < 0.05 {
@@ -88,7 +106,12 @@ impl World {
             Some(planes) => world_from_planes(planes, &sensor)?,
             None => Matrix4::identity(),
         };
-        Ok(World { primitives, scene_from_rotation, world_from_scene, calibration_planes })
+        Ok(World {
+            primitives,
+            scene_from_rotation,
+            world_from_scene,
+            calibration_planes,
+        })
     }
 
     /// p_W = world_from_rotation * p_R.
@@ -127,18 +150,26 @@ pub fn mounting_matrix(scene: &Scene) -> Matrix4<f64> {
         * base;
     let mut out = Matrix4::identity();
     out.fixed_view_mut::<3, 3>(0, 0).copy_from(&rot);
-    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::from(m.position_m.unwrap_or_default()));
+    out.fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&Vector3::from(m.position_m.unwrap_or_default()));
     out
 }
 
 /// The two boards' solids and the three calibration planes (ground, x board face, y board
 /// face), all normals pointing to the sensor's side.
-fn target_geometry(t: &CalibrationTarget, sensor: &Vector3<f64>, k: usize) -> Result<([Plane; 3], Vec<Shape>), SimError> {
+fn target_geometry(
+    t: &CalibrationTarget,
+    sensor: &Vector3<f64>,
+    k: usize,
+) -> Result<([Plane; 3], Vec<Shape>), SimError> {
     // Board frame before tilt/yaw: u along the axis, n the face normal toward the sensor's
     // side of the axis (into the positive octant), w up.
     let x_board = board(&t.x_board, Vector3::x(), Vector3::y());
     let y_board = board(&t.y_board, Vector3::y(), Vector3::x());
-    let ground = Plane { normal: Vector3::z(), offset: 0.0 };
+    let ground = Plane {
+        normal: Vector3::z(),
+        offset: 0.0,
+    };
     let planes = [ground, x_board.0, y_board.0];
     for (name, plane) in [("x_board", &planes[1]), ("y_board", &planes[2])] {
         if plane.normal.dot(sensor) - plane.offset <= 0.0 {
@@ -163,20 +194,43 @@ fn board(b: &Board, axis: Vector3<f64>, toward_sensor: Vector3<f64>) -> (Plane, 
     let (u, n, w) = (rot * axis, rot * toward_sensor, rot * Vector3::z());
     // Keep the lowest point of the face `bottom_m` above the ground.
     let bottom_along_w = b.bottom_m / w.z;
-    let centre = u * (b.start_m + b.width_m / 2.0) + w * (bottom_along_w + b.height_m / 2.0) - n * (b.thickness_m / 2.0);
+    let centre = u * (b.start_m + b.width_m / 2.0) + w * (bottom_along_w + b.height_m / 2.0)
+        - n * (b.thickness_m / 2.0);
     let axes = Matrix3::from_columns(&[u, w, n]);
-    let shape = Shape::oriented_box(centre, axes, Vector3::new(b.width_m, b.height_m, b.thickness_m));
+    let shape = Shape::oriented_box(
+        centre,
+        axes,
+        Vector3::new(b.width_m, b.height_m, b.thickness_m),
+    );
     // The face contains the origin-side line through W's origin.
-    (Plane { normal: n, offset: 0.0 }, shape)
+    (
+        Plane {
+            normal: n,
+            offset: 0.0,
+        },
+        shape,
+    )
 }
 
 /// W from the three calibration planes (frames.md): z = ground normal toward the sensor;
 /// x = along ground ∩ x board, pointing to the sensor's side of the y board; origin = common
 /// point; y = z × x, which must point to the sensor's side of the x board.
-pub fn world_from_planes(planes: &[Plane; 3], sensor: &Vector3<f64>) -> Result<Matrix4<f64>, SimError> {
+pub fn world_from_planes(
+    planes: &[Plane; 3],
+    sensor: &Vector3<f64>,
+) -> Result<Matrix4<f64>, SimError> {
     let [g, p2, p3] = planes;
-    let origin = intersect_three_planes([g.normal, p2.normal, p3.normal], [g.offset, p2.offset, p3.offset], 0.1)
-        .ok_or_else(|| SimError::invalid("calibration_target", "the three planes have no common point (boards parallel?)"))?;
+    let origin = intersect_three_planes(
+        [g.normal, p2.normal, p3.normal],
+        [g.offset, p2.offset, p3.offset],
+        0.1,
+    )
+    .ok_or_else(|| {
+        SimError::invalid(
+            "calibration_target",
+            "the three planes have no common point (boards parallel?)",
+        )
+    })?;
     let side = |p: &Plane| (p.normal.dot(sensor) - p.offset).signum();
     let z = g.normal * side(g);
     let mut x = g.normal.cross(&p2.normal).normalize();
@@ -185,7 +239,10 @@ pub fn world_from_planes(planes: &[Plane; 3], sensor: &Vector3<f64>) -> Result<M
     }
     let y = z.cross(&x);
     if y.dot(&(p2.normal * side(p2))) <= 0.0 {
-        return Err(SimError::invalid("calibration_target", "y = z × x points away from the sensor: the boards are the wrong way round"));
+        return Err(SimError::invalid(
+            "calibration_target",
+            "y = z × x points away from the sensor: the boards are the wrong way round",
+        ));
     }
     // Make x exactly perpendicular to z (it is, up to rounding: it lies in the ground plane).
     let x = y.cross(&z);
