@@ -6,6 +6,7 @@ use std::sync::Arc;
 use crate::data::{Input, Output, Ports};
 use crate::error::StageError;
 use crate::stage::{BuildContext, RunContext, Stage};
+use crate::yaml::{DeError, Node};
 
 /// A built stage, type-erased.
 pub trait DynStage: Send + Sync {
@@ -25,9 +26,10 @@ impl<S: Stage> DynStage for S {
 /// Error while building a stage from its options.
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
-    /// The options did not deserialize (unknown field, wrong type...).
+    /// The options did not deserialize (unknown field, wrong type...), with the position of
+    /// the offending YAML node.
     #[error("{0}")]
-    Options(String),
+    Options(DeError),
     /// The stage refused the options.
     #[error(transparent)]
     Stage(#[from] StageError),
@@ -39,12 +41,9 @@ pub trait StageType: Send + Sync {
     fn summary(&self) -> &'static str;
     /// JSON schema of the options (docs, types, defaults) from the config struct.
     fn schema(&self) -> schemars::Schema;
-    /// Builds the stage from options given as a deserializer.
-    fn build(
-        &self,
-        options: serde_json::Value,
-        ctx: &BuildContext,
-    ) -> Result<Box<dyn DynStage>, BuildError>;
+    /// Builds the stage from its options (a YAML map that keeps positions, so option errors
+    /// name their line:column).
+    fn build(&self, options: &Node, ctx: &BuildContext) -> Result<Box<dyn DynStage>, BuildError>;
 }
 
 struct TypeOf<S>(std::marker::PhantomData<fn() -> S>);
@@ -59,13 +58,8 @@ impl<S: Stage> StageType for TypeOf<S> {
     fn schema(&self) -> schemars::Schema {
         schemars::schema_for!(S::Config)
     }
-    fn build(
-        &self,
-        options: serde_json::Value,
-        ctx: &BuildContext,
-    ) -> Result<Box<dyn DynStage>, BuildError> {
-        let config: S::Config =
-            serde_json::from_value(options).map_err(|e| BuildError::Options(e.to_string()))?;
+    fn build(&self, options: &Node, ctx: &BuildContext) -> Result<Box<dyn DynStage>, BuildError> {
+        let config: S::Config = crate::yaml::from_node(options).map_err(BuildError::Options)?;
         Ok(Box::new(S::new(config, ctx)?))
     }
 }
@@ -83,7 +77,9 @@ impl Registry {
 
     /// Registers stage type `S`. Panics on a duplicate name (a programming error).
     pub fn register<S: Stage>(&mut self) -> &mut Self {
-        let prev = self.types.insert(S::TYPE, Arc::new(TypeOf::<S>(std::marker::PhantomData)));
+        let prev = self
+            .types
+            .insert(S::TYPE, Arc::new(TypeOf::<S>(std::marker::PhantomData)));
         assert!(prev.is_none(), "stage type `{}` registered twice", S::TYPE);
         self
     }
@@ -94,5 +90,10 @@ impl Registry {
 
     pub fn names(&self) -> impl Iterator<Item = &'static str> + '_ {
         self.types.keys().copied()
+    }
+
+    /// Every stage type, sorted by name.
+    pub fn types(&self) -> impl Iterator<Item = &Arc<dyn StageType>> + '_ {
+        self.types.values()
     }
 }

@@ -1,0 +1,404 @@
+//! The executor: runs a [`Plan`] on a rayon pool. Every stage whose inputs are ready is
+//! spawned at once, so independent branches overlap; a stage feeding several branches runs
+//! once and its `Arc`ed output is shared. LAS dumps are written by their own tasks (off the
+//! critical path) into temporary files that are renamed into place only when the whole run
+//! succeeded: a failed run leaves no output file.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::panic::AssertUnwindSafe;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::atomic::StagedFile;
+use crate::data::{Input, Output, PortType};
+use crate::error::StageError;
+use crate::plan::Plan;
+use crate::stage::{Progress, RunContext};
+use crate::yaml::Mark;
+
+/// How to run a plan.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Where `report.json` goes; `None` writes no report.
+    pub out_dir: Option<PathBuf>,
+    /// Progress bars on stderr (only shown when stderr is a terminal).
+    pub progress: bool,
+    /// Worker threads; `None` uses rayon's global pool (one per core).
+    pub threads: Option<usize>,
+}
+
+/// What one stage did. Times are seconds since the run started.
+#[derive(Clone, Debug, Serialize)]
+pub struct StageRecord {
+    pub id: String,
+    #[serde(rename = "type")]
+    pub type_name: String,
+    pub inputs: Vec<String>,
+    pub start_s: f64,
+    pub end_s: f64,
+    pub wall_s: f64,
+    /// Points of all input clouds together.
+    pub points_in: usize,
+    /// Points of the output cloud (0 without one).
+    pub points_out: usize,
+    pub outputs: Vec<PortType>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dump: Option<DumpRecord>,
+    pub summary: serde_json::Value,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub measurement: Option<serde_json::Value>,
+}
+
+/// A LAS/LAZ dump written by the run.
+#[derive(Clone, Debug, Serialize)]
+pub struct DumpRecord {
+    pub path: PathBuf,
+    pub points: usize,
+    pub bytes: u64,
+    pub start_s: f64,
+    pub end_s: f64,
+}
+
+/// A run that went through.
+pub struct RunResult {
+    /// Every stage's output bundle by stage id.
+    pub outputs: BTreeMap<String, Arc<Output>>,
+    /// Per-stage records in pipeline-file order.
+    pub records: Vec<StageRecord>,
+    /// The content of report.json.
+    pub report: serde_json::Value,
+    /// Where report.json was written.
+    pub report_path: Option<PathBuf>,
+}
+
+/// Why a run stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// A stage returned an error (or its dump could not be written).
+    #[error("stage `{}` ({}, {}) failed: {}", .0.id, .0.type_name, .0.mark, .0.error)]
+    Stage(Box<StageFailure>),
+    /// A stage panicked; `error` holds the panic message.
+    #[error("stage `{}` ({}, {}) panicked: {} (a bug in the stage: please report it)", .0.id, .0.type_name, .0.mark, .0.error)]
+    Panic(Box<StageFailure>),
+    #[error("writing outputs failed: {0}")]
+    Output(StageError),
+    #[error("cannot start {0} worker threads")]
+    Pool(String),
+}
+
+/// Which stage failed, where it is defined, and why.
+#[derive(Debug)]
+pub struct StageFailure {
+    pub id: String,
+    pub type_name: String,
+    pub mark: Mark,
+    pub error: StageError,
+}
+
+impl StageFailure {
+    fn new(spec: &crate::config::StageSpec, mark: Mark, error: StageError) -> Box<Self> {
+        Box::new(StageFailure {
+            id: spec.id.clone(),
+            type_name: spec.type_name.clone(),
+            mark,
+            error,
+        })
+    }
+}
+
+impl RunError {
+    /// The id of the stage that failed, if a stage did.
+    pub fn stage_id(&self) -> Option<&str> {
+        match self {
+            RunError::Stage(f) | RunError::Panic(f) => Some(&f.id),
+            _ => None,
+        }
+    }
+}
+
+struct State {
+    outputs: Vec<Option<Arc<Output>>>,
+    waiting_on: Vec<usize>,
+    records: Vec<Option<StageRecord>>,
+    dumps: Vec<(usize, StagedFile, DumpRecord)>,
+    failure: Option<RunError>,
+}
+
+struct Shared<'p> {
+    plan: &'p Plan,
+    t0: Instant,
+    bars: Option<indicatif::MultiProgress>,
+    state: Mutex<State>,
+}
+
+impl Shared<'_> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        // A panic while holding the lock is caught per stage; the state is still consistent.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    fn now(&self) -> f64 {
+        self.t0.elapsed().as_secs_f64()
+    }
+    fn fail(&self, e: RunError) {
+        let mut st = self.lock();
+        if st.failure.is_none() {
+            st.failure = Some(e);
+        }
+    }
+}
+
+impl Plan {
+    /// Runs the plan. On success every dump and `report.json` are in place; on failure none
+    /// of this run's output files exist.
+    pub fn run(&self, options: &RunOptions) -> Result<RunResult, RunError> {
+        match options.threads {
+            None => self.run_in_pool(options),
+            Some(n) => {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(n.max(1))
+                    .build()
+                    .map_err(|e| RunError::Pool(format!("{n}: {e}")))?;
+                pool.install(|| self.run_in_pool(options))
+            }
+        }
+    }
+
+    fn run_in_pool(&self, options: &RunOptions) -> Result<RunResult, RunError> {
+        let n = self.stages.len();
+        let show_bars = options.progress && std::io::stderr().is_terminal();
+        let shared = Shared {
+            plan: self,
+            t0: Instant::now(),
+            bars: show_bars.then(indicatif::MultiProgress::new),
+            state: Mutex::new(State {
+                outputs: vec![None; n],
+                waiting_on: self.stages.iter().map(|s| s.upstream.len()).collect(),
+                records: vec![None; n],
+                dumps: vec![],
+                failure: None,
+            }),
+        };
+        let started_unix = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        rayon::scope(|scope| {
+            for i in self
+                .order
+                .iter()
+                .copied()
+                .filter(|&i| self.stages[i].upstream.is_empty())
+            {
+                spawn_stage(scope, &shared, i);
+            }
+        });
+        let wall_s = shared.now();
+        let state = shared.state.into_inner().unwrap_or_else(|p| p.into_inner());
+        if let Some(failure) = state.failure {
+            return Err(failure); // dropping `state.dumps` removes the staged files
+        }
+        let mut records: Vec<StageRecord> = state
+            .records
+            .into_iter()
+            .map(|r| r.expect("every stage ran"))
+            .collect();
+        for (i, staged, record) in state.dumps {
+            staged.commit().map_err(RunError::Output)?;
+            records[i].dump = Some(record);
+        }
+        let outputs: BTreeMap<String, Arc<Output>> = self
+            .stages
+            .iter()
+            .zip(state.outputs)
+            .map(|(s, o)| (s.spec.id.clone(), o.expect("every stage ran")))
+            .collect();
+        let report = serde_json::json!({
+            "pipeline": self.pipeline.name,
+            "description": self.pipeline.description,
+            "file": self.pipeline.file,
+            "params": self.pipeline.params_json(),
+            "started_unix_s": started_unix,
+            "wall_s": wall_s,
+            "threads": rayon::current_num_threads(),
+            "stages": records,
+            "warnings": self.warnings.iter().map(|w| w.to_string()).collect::<Vec<_>>(),
+        });
+        let report_path = match &options.out_dir {
+            Some(dir) => {
+                let path = dir.join("report.json");
+                let text = serde_json::to_vec_pretty(&report).expect("JSON values serialize");
+                crate::atomic::write_bytes_atomic(&path, &text).map_err(RunError::Output)?;
+                Some(path)
+            }
+            None => None,
+        };
+        Ok(RunResult {
+            outputs,
+            records,
+            report,
+            report_path,
+        })
+    }
+}
+
+fn spawn_stage<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
+    scope.spawn(move |scope| {
+        let planned = &shared.plan.stages[i];
+        let spec = &planned.spec;
+        let input = {
+            let st = shared.lock();
+            if st.failure.is_some() {
+                return; // the run is stopping: start nothing new
+            }
+            Input::new(
+                planned
+                    .upstream
+                    .iter()
+                    .map(|&j| {
+                        (
+                            shared.plan.stages[j].spec.id.clone(),
+                            st.outputs[j].clone().expect("upstream ran"),
+                        )
+                    })
+                    .collect(),
+            )
+        };
+        let points_in: usize = input.clouds().map(|(_, c)| c.len()).sum();
+        let bar = shared.bars.as_ref().map(|m| {
+            let bar = m.add(indicatif::ProgressBar::new_spinner());
+            bar.set_message(format!("{} ({})", spec.id, spec.type_name));
+            bar.enable_steady_tick(std::time::Duration::from_millis(120));
+            bar
+        });
+        let ctx = RunContext {
+            stage_id: spec.id.clone(),
+            progress: Progress(bar.clone()),
+        };
+        let start_s = shared.now();
+        let result = std::panic::catch_unwind(AssertUnwindSafe(|| planned.stage.run(&input, &ctx)));
+        let end_s = shared.now();
+        if let Some(bar) = bar {
+            bar.finish_and_clear();
+        }
+        let output = match result {
+            Ok(Ok(output)) => match check_output(&output, &planned.ports.outputs) {
+                Ok(()) => Arc::new(output),
+                Err(error) => {
+                    return shared.fail(RunError::Stage(StageFailure::new(
+                        spec,
+                        spec.mark.clone(),
+                        error,
+                    )))
+                }
+            },
+            Ok(Err(error)) => {
+                return shared.fail(RunError::Stage(StageFailure::new(
+                    spec,
+                    spec.mark.clone(),
+                    error,
+                )))
+            }
+            Err(panic) => {
+                let message = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                return shared.fail(RunError::Panic(StageFailure::new(
+                    spec,
+                    spec.mark.clone(),
+                    StageError::failed(message),
+                )));
+            }
+        };
+        let record = StageRecord {
+            id: spec.id.clone(),
+            type_name: spec.type_name.clone(),
+            inputs: spec.inputs.iter().map(|(id, _)| id.clone()).collect(),
+            start_s,
+            end_s,
+            wall_s: end_s - start_s,
+            points_in,
+            points_out: output.cloud.as_ref().map_or(0, |c| c.len()),
+            outputs: output.types(),
+            dump: None,
+            summary: output.summary.clone(),
+            measurement: output
+                .measurement
+                .as_ref()
+                .and_then(|m| serde_json::to_value(&**m).ok()),
+        };
+        if let (Some((path, _)), Some(cloud)) = (&spec.dump, &output.cloud) {
+            let (path, cloud) = (path.clone(), cloud.clone());
+            scope.spawn(move |_| write_dump(shared, i, &path, &cloud));
+        }
+        let ready: Vec<usize> = {
+            let mut st = shared.lock();
+            st.outputs[i] = Some(output);
+            st.records[i] = Some(record);
+            planned
+                .downstream
+                .iter()
+                .copied()
+                .filter(|&d| {
+                    st.waiting_on[d] -= 1;
+                    st.waiting_on[d] == 0
+                })
+                .collect()
+        };
+        for d in ready {
+            spawn_stage(scope, shared, d);
+        }
+    });
+}
+
+/// A stage must return what it declared (downstream stages rely on it).
+fn check_output(output: &Output, declared: &[PortType]) -> Result<(), StageError> {
+    let has = output.types();
+    match declared.iter().find(|t| !has.contains(t)) {
+        Some(t) => Err(StageError::failed(format!(
+            "declared a {} output but returned none",
+            t.name()
+        ))),
+        None => match &output.cloud {
+            Some(c) => c
+                .check_lengths()
+                .map_err(|e| StageError::failed(format!("returned a broken cloud: {e}"))),
+            None => Ok(()),
+        },
+    }
+}
+
+fn write_dump(shared: &Shared<'_>, i: usize, path: &Path, cloud: &crate::cloud::PointCloud) {
+    if shared.lock().failure.is_some() {
+        return;
+    }
+    let start_s = shared.now();
+    match crate::las::stage_las(path, cloud) {
+        Ok(staged) => {
+            let record = DumpRecord {
+                path: path.to_path_buf(),
+                points: cloud.len(),
+                bytes: staged.len(),
+                start_s,
+                end_s: shared.now(),
+            };
+            shared.lock().dumps.push((i, staged, record));
+        }
+        Err(e) => {
+            let spec = &shared.plan.stages[i].spec;
+            let mark = spec
+                .dump
+                .as_ref()
+                .map_or_else(|| spec.mark.clone(), |(_, m)| m.clone());
+            shared.fail(RunError::Stage(StageFailure::new(
+                spec,
+                mark,
+                StageError::failed(format!("dump: {e}")),
+            )));
+        }
+    }
+}
