@@ -25,6 +25,7 @@ pub mod labels;
 pub mod las;
 pub mod measurement;
 pub mod plan;
+pub mod plugin_host;
 pub mod registry;
 pub mod stage;
 pub mod yaml;

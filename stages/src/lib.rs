@@ -2,12 +2,14 @@
 //! its config struct, docs, `Stage` impl and tests, then add one line to
 //! [`register_builtin`].
 
-use bedscan_pipeline::Registry;
-
+pub mod plugin;
 pub mod read_las;
+
+use bedscan_pipeline::Registry;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
+    registry.register::<plugin::PluginStage>();
     registry.register::<read_las::ReadLas>();
 }
 
