@@ -27,6 +27,7 @@ pub mod measurement;
 pub mod plan;
 pub mod plugin_host;
 pub mod registry;
+pub mod scans;
 pub mod stage;
 pub mod yaml;
 
@@ -34,6 +35,7 @@ pub use cloud::{Frame, PointCloud};
 pub use data::{Input, InputPort, Need, Output, PortType, Ports};
 pub use error::StageError;
 pub use registry::Registry;
+pub use scans::{ScanInfo, ScanTable};
 pub use stage::{BuildContext, RunContext, Stage};
 
 /// Why [`run_file`] failed.

@@ -2,15 +2,21 @@
 //! its config struct, docs, `Stage` impl and tests, then add one line to
 //! [`register_builtin`].
 
+use bedscan_pipeline::Registry;
+
+pub mod decode_sick;
+pub mod deskew;
 pub mod plugin;
 pub mod read_las;
-
-use bedscan_pipeline::Registry;
+pub mod transform;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
+    registry.register::<decode_sick::DecodeSick>();
+    registry.register::<deskew::Deskew>();
     registry.register::<plugin::PluginStage>();
     registry.register::<read_las::ReadLas>();
+    registry.register::<transform::Transform>();
 }
 
 /// A registry with every built-in stage.
