@@ -117,6 +117,37 @@ impl Node {
             .map(|(_, v)| v)
     }
 
+    /// A node from JSON, marked `<json>:1:1` (tests and tools that build options in code).
+    pub fn from_json(value: &serde_json::Value) -> Node {
+        use serde_json::Value as J;
+        let mark = Mark::new(&Arc::from("<json>"), 1, 1);
+        let value = match value {
+            J::Null => Value::Null,
+            J::Bool(b) => Value::Bool(*b),
+            J::Number(n) => match n.as_i64() {
+                Some(i) => Value::Int(i),
+                None => Value::Float(n.as_f64().unwrap_or(f64::NAN)),
+            },
+            J::String(s) => Value::Str {
+                text: s.clone(),
+                plain: false,
+            },
+            J::Array(a) => Value::Seq(a.iter().map(Node::from_json).collect()),
+            J::Object(o) => Value::Map(
+                o.iter()
+                    .map(|(k, v)| {
+                        let key = Value::Str {
+                            text: k.clone(),
+                            plain: true,
+                        };
+                        (Node::new(key, mark.clone()), Node::from_json(v))
+                    })
+                    .collect(),
+            ),
+        };
+        Node::new(value, mark)
+    }
+
     /// The node as JSON (for report.json).
     pub fn to_json(&self) -> serde_json::Value {
         use serde_json::Value as J;

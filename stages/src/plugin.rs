@@ -186,7 +186,8 @@ mod tests {
             stage_id: "segment".into(),
             validate_only,
         };
-        registry.get("plugin").unwrap().build(options, &ctx)
+        let options = bedscan_pipeline::yaml::Node::from_json(&options);
+        registry.get("plugin").unwrap().build(&options, &ctx)
     }
 
     #[test]
