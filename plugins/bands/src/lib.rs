@@ -1,7 +1,7 @@
 //! `bands`: a bedscan segmenter plugin built on height histograms and wall bands in W, with the
 //! truck's heading refined from the fitted side-board planes.
 //!
-//! 1. Ground: the densest 1 cm height layer within `ground_z_range_m`, refined to the median
+//! 1. Ground: the densest 1 cm height layer within `ground_search_m` of z = 0, refined to the median
 //!    height of its points.
 //! 2. Bed floor: among the dense height layers within `floor_height_m` of the ground, the one
 //!    covering the largest plan-view area (a cab roof can be denser, never larger). A floor
@@ -15,7 +15,7 @@
 //!    `wall_peak_share` of the side's densest layer is the board's inner face (outer faces,
 //!    wheels and the cab lie further out). A plane is fitted to the band around it; the
 //!    heading is then re-estimated from the four wall normals and the pass repeated.
-//! 5. Labels from the fitted planes: wall = within `wall_band_m` of an inner face, inside the
+//! 5. Labels from the fitted planes: wall = within `wall_tolerance_m` of an inner face, inside the
 //!    bed and between the floor and `board_height_max_m`; floor = near the floor plane and
 //!    inside the walls; cab = ahead of the front board above the floor; ground near the
 //!    ground layer; points labelled noise upstream stay noise. The five planes are returned.
@@ -67,29 +67,35 @@ pub struct Config {
     /// Largest |yaw| of a parked truck from `cab_toward` (degrees).
     #[serde(default = "d_max_yaw")]
     pub max_yaw_deg: f64,
-    /// The ground layer is searched between these heights in W (metres).
-    #[serde(default = "d_ground_range")]
-    pub ground_z_range_m: [f64; 2],
-    /// The bed floor's height above the ground, [min, max] (metres); include 0 for a bed
-    /// standing on the ground.
+    /// The ground layer is searched within this distance of z = 0 in W (metres).
+    #[serde(default = "d_ground_search")]
+    pub ground_search_m: f64,
+    /// The bed floor's height above the ground, [min, max] (metres); include 0 (e.g.
+    /// [-0.05, 0.05]) for a bed standing on the ground.
     #[serde(default = "d_floor_height")]
     pub floor_height_m: [f64; 2],
     /// Highest board top above the floor (metres).
     #[serde(default = "d_board_max")]
     pub board_height_max_m: f64,
-    /// Half thickness of the ground and floor layers (metres; about 3x the range noise).
+    /// Half thickness of the ground layer (metres; about 3x the range noise).
     #[serde(default = "d_layer")]
-    pub layer_half_m: f64,
-    /// Half thickness of a wall band around its inner face (metres; below the board
-    /// thickness so the outer face stays out).
+    pub ground_tolerance_m: f64,
+    /// Half thickness of the floor layer (metres; about 3x the range noise).
+    #[serde(default = "d_layer")]
+    pub floor_tolerance_m: f64,
+    /// Half thickness of a wall band around its inner face (metres; keep it below the board
+    /// thickness so the outer face stays out). Outside the face only half of it is used.
     #[serde(default = "d_wall_band")]
-    pub wall_band_m: f64,
+    pub wall_tolerance_m: f64,
     /// How far beyond the floor's edge a wall is searched (metres).
     #[serde(default = "d_wall_search")]
     pub wall_search_m: f64,
     /// A layer is the inner face once it holds this share of the side's densest layer.
     #[serde(default = "d_peak_share")]
     pub wall_peak_share: f64,
+    /// Thickest front board (metres): points further ahead of its inner face are the cab.
+    #[serde(default = "d_board_thickness")]
+    pub board_thickness_max_m: f64,
     /// Fewest points a surface (ground, floor, each wall) may have.
     #[serde(default = "d_min_points")]
     pub min_points: usize,
@@ -98,8 +104,11 @@ pub struct Config {
 fn d_max_yaw() -> f64 {
     8.0
 }
-fn d_ground_range() -> [f64; 2] {
-    [-0.3, 0.3]
+fn d_ground_search() -> f64 {
+    0.3
+}
+fn d_board_thickness() -> f64 {
+    0.15
 }
 fn d_floor_height() -> [f64; 2] {
     [0.3, 2.5]
@@ -143,8 +152,11 @@ impl Segmenter for Bands {
             }
         }
         let positive = [
-            ("layer_half_m", c.layer_half_m),
-            ("wall_band_m", c.wall_band_m),
+            ("ground_search_m", c.ground_search_m),
+            ("ground_tolerance_m", c.ground_tolerance_m),
+            ("floor_tolerance_m", c.floor_tolerance_m),
+            ("wall_tolerance_m", c.wall_tolerance_m),
+            ("board_thickness_max_m", c.board_thickness_max_m),
             ("wall_search_m", c.wall_search_m),
             ("board_height_max_m", c.board_height_max_m),
         ];
@@ -162,12 +174,8 @@ impl Segmenter for Bands {
         if !(c.wall_peak_share > 0.0 && c.wall_peak_share <= 1.0) {
             return Err("option `wall_peak_share`: must be in (0, 1]".into());
         }
-        if c.floor_height_m[0] > c.floor_height_m[1]
-            || c.ground_z_range_m[0] >= c.ground_z_range_m[1]
-        {
-            return Err(
-                "options `floor_height_m` / `ground_z_range_m`: [min, max] with min < max".into(),
-            );
+        if c.floor_height_m[0] > c.floor_height_m[1] {
+            return Err("option `floor_height_m`: [min, max] with min <= max".into());
         }
         Ok(Bands { config })
     }
@@ -267,7 +275,7 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
     let z_of = |i: &u32| cloud.z[*i as usize] as f64;
 
     // 1. Ground.
-    let [g_lo, g_hi] = c.ground_z_range_m;
+    let (g_lo, g_hi) = (-c.ground_search_m, c.ground_search_m);
     let h = histogram(region.iter().map(z_of), g_lo, g_hi);
     let peak = h
         .iter()
@@ -276,16 +284,16 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
         .map(|(k, _)| k)
         .unwrap_or(0);
     let peak_z = g_lo + (peak as f64 + 0.5) * BIN;
-    let ground_z = median(region.iter().map(z_of).filter(|z| (z - peak_z).abs() < c.layer_half_m).collect())
+    let ground_z = median(region.iter().map(z_of).filter(|z| (z - peak_z).abs() < c.ground_tolerance_m).collect())
         .filter(|_| h[peak] >= c.min_points as f64)
         .ok_or_else(|| {
-            format!("no ground layer between z = {g_lo} and {g_hi} m in the parking region (option `ground_z_range_m`)")
+            format!("no ground layer between z = {g_lo} and {g_hi} m in the parking region (option `ground_search_m`)")
         })?;
 
     // 2. Bed floor: the dense layer with the largest plan-view area.
     let (f_lo, f_hi) = (
-        ground_z + c.floor_height_m[0] - c.layer_half_m,
-        ground_z + c.floor_height_m[1] + c.layer_half_m,
+        ground_z + c.floor_height_m[0] - c.floor_tolerance_m,
+        ground_z + c.floor_height_m[1] + c.floor_tolerance_m,
     );
     let h = histogram(region.iter().map(z_of), f_lo, f_hi);
     let h_max = h.iter().cloned().fold(0.0, f64::max);
@@ -301,7 +309,7 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
         let z = f_lo + (k as f64 + 0.5) * BIN;
         let cells: HashSet<(i64, i64)> = region
             .iter()
-            .filter(|i| (z_of(i) - z).abs() < c.layer_half_m)
+            .filter(|i| (z_of(i) - z).abs() < c.floor_tolerance_m)
             .map(|&i| {
                 (
                     (cloud.x[i as usize] as f64 / 0.1).floor() as i64,
@@ -325,10 +333,10 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
     let floor_pts: Vec<u32> = region
         .iter()
         .copied()
-        .filter(|i| (z_of(i) - floor_peak).abs() < c.layer_half_m)
+        .filter(|i| (z_of(i) - floor_peak).abs() < c.floor_tolerance_m)
         .collect();
     let floor_z = median(floor_pts.iter().map(z_of).collect()).expect("a peak has points");
-    let on_ground = (floor_z - ground_z).abs() < c.layer_half_m;
+    let on_ground = (floor_z - ground_z).abs() < c.floor_tolerance_m;
 
     // Board-height points: where the walls are.
     let board: Vec<u32> = region
@@ -336,7 +344,7 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
         .copied()
         .filter(|i| {
             let hgt = z_of(i) - floor_z;
-            hgt > 2.0 * c.layer_half_m && hgt < c.board_height_max_m
+            hgt > 2.0 * c.floor_tolerance_m && hgt < c.board_height_max_m
         })
         .collect();
     let xy = |i: u32| Vector2::new(cloud.x[i as usize] as f64, cloud.y[i as usize] as f64);
@@ -429,14 +437,17 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                 k += 1;
             }
             let s_face = start + (k as f64 + 0.5) * BIN;
-            let band = (2.0 * c.wall_band_m).max(0.05);
+            let band = (2.0 * c.wall_tolerance_m).max(0.05);
             let pts: Vec<Vector3<f64>> = board
                 .iter()
                 .filter(|&&i| {
                     let q = uv(i);
                     // Asymmetric: the outer face lies beyond the inner one.
                     let ds = sign * q[coord] - s_face;
-                    q[other] > span[0] && q[other] < span[1] && ds > -band && ds < c.wall_band_m
+                    q[other] > span[0]
+                        && q[other] < span[1]
+                        && ds > -band
+                        && ds < c.wall_tolerance_m
                 })
                 .map(|&i| point(i as usize))
                 .collect();
@@ -486,7 +497,7 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
     let floor_in: Vec<Vector3<f64>> = floor_pts
         .iter()
         .map(|&i| point(i as usize))
-        .filter(|p| inside(p, c.wall_band_m))
+        .filter(|p| inside(p, c.wall_tolerance_m))
         .collect();
     let floor = fit_plane(floor_in.iter().copied())
         .filter(|f| f.count >= c.min_points)
@@ -510,7 +521,7 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             }
             let p = point(i);
             let height = floor_n.dot(&p) - floor_o;
-            let near_ground = (p.z - ground_z).abs() < c.layer_half_m;
+            let near_ground = (p.z - ground_z).abs() < c.ground_tolerance_m;
             if !in_region(&p) {
                 return if near_ground {
                     label::GROUND
@@ -519,8 +530,8 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                 };
             }
             let d: Vec<f64> = walls.iter().map(|w| w.inside(&p)).collect();
-            let in_bed = d.iter().all(|&v| v > -c.wall_band_m);
-            if in_bed && height > c.layer_half_m && height < c.board_height_max_m {
+            let in_bed = d.iter().all(|&v| v > -c.wall_tolerance_m);
+            if in_bed && height > c.floor_tolerance_m && height < c.board_height_max_m {
                 let (k, dk) = d
                     .iter()
                     .enumerate()
@@ -528,11 +539,14 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                     .expect("four walls");
                 // Narrower outside the face: the board's top surface starts there and would
                 // tilt a plane fitted to the labels.
-                if *dk > -0.5 * c.wall_band_m && *dk < c.wall_band_m {
+                if *dk > -0.5 * c.wall_tolerance_m && *dk < c.wall_tolerance_m {
                     return walls[k].label;
                 }
             }
-            if in_bed && d.iter().all(|&v| v > c.wall_band_m) && height.abs() < c.layer_half_m {
+            if in_bed
+                && d.iter().all(|&v| v > c.wall_tolerance_m)
+                && height.abs() < c.floor_tolerance_m
+            {
                 return label::BED_FLOOR;
             }
             if near_ground && !(on_ground && in_bed) {
@@ -543,7 +557,10 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                 .iter()
                 .filter(|w| w.label == label::WALL_LEFT || w.label == label::WALL_RIGHT)
                 .all(|w| w.inside(&p) > -0.3);
-            if front.inside(&p) < -c.wall_band_m && sides_ok && height > c.layer_half_m {
+            if front.inside(&p) < -c.board_thickness_max_m
+                && sides_ok
+                && height > c.floor_tolerance_m
+            {
                 return label::CAB;
             }
             label::OTHER
