@@ -10,8 +10,8 @@
 //!    for a bed on the ground), when it is clearly elongated and within `max_yaw_deg` of
 //!    `cab_toward`; else `cab_toward` itself.
 //! 4. Walls, three passes: in the truck's frame (u forward, v left), for each side a 1 cm
-//!    histogram of the board-height points across that side; walking outward from the floor's
-//!    edge (from the centre for a bed on the ground), the first layer reaching
+//!    histogram of the board-height points across that side; walking outward from inside the
+//!    floor's edge (from the centre for a bed on the ground), the first layer reaching
 //!    `wall_peak_share` of the side's densest layer is the board's inner face (outer faces,
 //!    wheels and the cab lie further out). A plane is fitted to the band around it; the
 //!    heading is then re-estimated from the four wall normals and the pass repeated.
@@ -123,7 +123,7 @@ fn d_wall_band() -> f64 {
     0.03
 }
 fn d_wall_search() -> f64 {
-    1.0
+    1.5
 }
 fn d_peak_share() -> f64 {
     0.1
@@ -390,15 +390,17 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             return Err("bed floor: too few points to find the bed's extent".into());
         }
         let ext = [
-            [percentile(&mut us, 0.02), percentile(&mut us, 0.98)],
-            [percentile(&mut vs, 0.02), percentile(&mut vs, 0.98)],
+            [percentile(&mut us, 0.005), percentile(&mut us, 0.995)],
+            [percentile(&mut vs, 0.005), percentile(&mut vs, 0.995)],
         ];
         let centre = [(ext[0][0] + ext[0][1]) / 2.0, (ext[1][0] + ext[1][1]) / 2.0];
         let mut found = vec![];
         for (wall_label, coord, sign) in SIDES {
             let other = 1 - coord;
-            // Start just inside the floor's edge (at the centre for a bed on the ground), in
-            // the side's outward coordinate s = sign * coordinate.
+            // Start well inside the floor's edge (at the centre for a bed on the ground), in
+            // the side's outward coordinate s = sign * coordinate. An empty bed holds only
+            // dust at board height, so that is safe, and needed: the far end of a long floor
+            // is sparse and its percentile edge falls short of the wall.
             let edge = if sign > 0.0 {
                 ext[coord][1]
             } else {
@@ -407,10 +409,11 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             let start = if on_ground {
                 sign * centre[coord]
             } else {
-                edge - 0.1
+                edge - c.wall_search_m
             };
             let end = edge + c.wall_search_m;
-            let span = [ext[other][0] + 0.1, ext[other][1] - 0.1];
+            // Clear of the perpendicular boards, whose points would add a baseline.
+            let span = [ext[other][0] + 0.25, ext[other][1] - 0.25];
             let s_of: Vec<f64> = board
                 .iter()
                 .filter_map(|&i| {
@@ -423,8 +426,8 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             let name = bedscan_pipeline::labels::name(wall_label).unwrap_or("wall");
             if h_max < c.min_points as f64 / 3.0 {
                 return Err(format!(
-                    "{name}: no board-height points within {} m beyond the floor's edge (options `wall_search_m`, `board_height_max_m`)",
-                    c.wall_search_m
+                    "{name}: no board-height layer within {} m beyond the floor's edge (densest {h_max} points in {} candidates; options `wall_search_m`, `board_height_max_m`, `min_points`)",
+                    c.wall_search_m, s_of.len()
                 ));
             }
             // Inside an empty bed there is only dust at board height, so a low share finds

@@ -1,0 +1,181 @@
+//! The bands plugin on the simulator's bay scenes, through the real decode -> deskew ->
+//! transform stages (with the scene's true world_from_rotation): every labelled wall and the
+//! floor must lie on the true inner surfaces derived from truth.json's corners A-D.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use bedscan_pipeline::geom::fit_plane;
+use bedscan_pipeline::plugin_host;
+use bedscan_pipeline::{labels, BuildContext, Input, Output, PointCloud, RunContext, Stage};
+use bedscan_sim::{simulate, Scene, Truth};
+use bedscan_stages::{decode_sick::DecodeSick, deskew::Deskew, transform::Transform};
+use nalgebra::Vector3;
+use serde_json::json;
+
+fn stage<S: Stage>(options: serde_json::Value) -> S {
+    S::new(
+        serde_json::from_value(options).unwrap(),
+        &BuildContext::default(),
+    )
+    .unwrap()
+}
+
+fn run<S: Stage>(s: &S, input: Output) -> Output {
+    s.run(&Input::single(input), &RunContext::default())
+        .unwrap()
+}
+
+/// Simulates `scene` (platform angles narrowed to `angles` to keep the test fast) and returns
+/// the cloud in W with the truth.
+fn world_cloud(scene_file: &str, angles: [f64; 2]) -> (Arc<PointCloud>, Truth) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../pipelines/scenes")
+        .join(scene_file);
+    let mut scene = Scene::load(&path).unwrap();
+    scene.platform.start_angle_deg = angles[0];
+    scene.platform.end_angle_deg = Some(angles[1]);
+    let sim = simulate(&scene).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    sim.write_dir(dir.path()).unwrap();
+    let t = &sim.truth;
+    let decoded = run(
+        &stage::<DecodeSick>(json!({"file": dir.path().join("capture.cola")})),
+        Output::default(),
+    );
+    // The constant range bias is what the calibration estimates; correct it as it would.
+    let mut deskew = json!({"r_m": t.sensor.r_m, "time_offset_s": t.sensor.time_offset_s, "range_offset_m": t.sensor.range_bias_m});
+    match t.encoder.source.as_str() {
+        "csv" => deskew["encoder_log"] = json!(dir.path().join("encoder.csv")),
+        _ => {
+            deskew["ticks_per_rev"] = json!(t.encoder.ticks_per_rev);
+            deskew["zero_ticks"] = json!(t.encoder.zero_ticks);
+            deskew["sign"] = json!(t.encoder.sign);
+        }
+    }
+    let deskewed = run(&stage::<Deskew>(deskew), decoded);
+    let world = run(
+        &stage::<Transform>(json!({"world_from_rotation": t.world_from_rotation})),
+        deskewed,
+    );
+    (world.cloud.unwrap(), sim.truth.clone())
+}
+
+/// Inner faces from the corners: (label, inward normal, offset); floor normal up.
+fn true_faces(truth: &Truth) -> Vec<(u8, Vector3<f64>, f64)> {
+    let bed = truth.bed.as_ref().unwrap();
+    let p = |c: [f64; 3]| Vector3::from(c) / 1000.0;
+    let (a, b, c, d) = (
+        p(bed.figures.a_mm),
+        p(bed.figures.b_mm),
+        p(bed.figures.c_mm),
+        p(bed.figures.d_mm),
+    );
+    let centre = (a + b + c + d) / 4.0;
+    let face = |lab: u8, p0: Vector3<f64>, p1: Vector3<f64>| {
+        let along = (p1 - p0).normalize();
+        let mut n = Vector3::new(-along.y, along.x, 0.0);
+        if n.dot(&(centre - p0)) < 0.0 {
+            n = -n;
+        }
+        (lab, n, n.dot(&p0))
+    };
+    vec![
+        face(labels::WALL_FRONT, a, d),
+        face(labels::WALL_REAR, b, c),
+        face(labels::WALL_LEFT, a, b),
+        face(labels::WALL_RIGHT, d, c),
+        (labels::BED_FLOOR, Vector3::z(), centre.z),
+    ]
+}
+
+fn check_scene(scene: &str, angles: [f64; 2], options: serde_json::Value) {
+    let (cloud, truth) = world_cloud(scene, angles);
+    let plugin =
+        plugin_host::load(&bedscan_plugin::testing::workspace_cdylib("bedscan_bands").unwrap())
+            .unwrap();
+    let out = plugin
+        .create(&options)
+        .unwrap()
+        .segment(&cloud, None)
+        .unwrap();
+    for (lab, normal, offset) in true_faces(&truth) {
+        let name = labels::name(lab).unwrap();
+        let pts: Vec<Vector3<f64>> = (0..cloud.len())
+            .filter(|&i| out.labels[i] == lab)
+            .map(|i| cloud.point(i))
+            .collect();
+        let far = pts
+            .iter()
+            .filter(|p| (normal.dot(p) - offset).abs() > 0.05)
+            .count();
+        let fit = fit_plane(pts.iter().copied());
+        let err = fit
+            .as_ref()
+            .map(|f| (normal.dot(&f.centroid) - offset) * 1e3);
+        eprintln!(
+            "{scene} {name}: {} points, {far} over 5 cm off, centroid offset {err:?} mm",
+            pts.len()
+        );
+        // A board whose inner face the scanner is behind (the near side of a bed seen from
+        // above its edge) shows only its top and outer face: no segmenter can label that face.
+        let sensor = Vector3::new(
+            truth.world_from_rotation[0][3],
+            truth.world_from_rotation[1][3],
+            truth.world_from_rotation[2][3],
+        );
+        // So is one seen at a grazing angle (under 10 deg from its plane).
+        let seen_at = fit.as_ref().map_or(0.0, |f| {
+            let to_sensor = sensor - f.centroid;
+            (normal.dot(&to_sensor) / to_sensor.norm())
+                .asin()
+                .to_degrees()
+        });
+        if lab != labels::BED_FLOOR && seen_at < 10.0 {
+            eprintln!(
+                "{scene} {name}: inner face seen at {seen_at:.1} deg from the scanner, not checked"
+            );
+            continue;
+        }
+        assert!(pts.len() >= 50, "{scene} {name}: {} points", pts.len());
+        assert!(
+            far * 50 <= pts.len(),
+            "{scene} {name}: {far} of {} points over 5 cm off the true face",
+            pts.len()
+        );
+        assert!(
+            err.unwrap().abs() < 5.0,
+            "{scene} {name}: labelled points' centroid {err:?} mm off the true face"
+        );
+    }
+}
+
+#[test]
+fn light_truck_in_the_bay() {
+    check_scene(
+        "bay-light-truck.yaml",
+        [-90.0, 90.0],
+        json!({"region_min": [-1.0, 0.5, -0.5], "region_max": [4.5, 9.5, 4.5], "cab_toward": "-y"}),
+    );
+}
+
+#[test]
+fn heavy_truck_in_the_bay() {
+    check_scene(
+        "bay-heavy-truck.yaml",
+        [-90.0, 90.0],
+        json!({"region_min": [-1.0, 2.0, -0.5], "region_max": [5.0, 15.0, 4.5], "cab_toward": "-y"}),
+    );
+}
+
+#[test]
+fn paper_foam_model_on_the_lab_floor() {
+    check_scene(
+        "paper-lab-foam-bed.yaml",
+        [-180.0, 180.0],
+        json!({
+            "region_min": [0.0, 0.6, -0.3], "region_max": [3.0, 3.8, 1.5], "cab_toward": "-y",
+            "floor_height_m": [-0.05, 0.05], "board_height_max_m": 0.8,
+        }),
+    );
+}
