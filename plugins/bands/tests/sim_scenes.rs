@@ -179,3 +179,121 @@ fn paper_foam_model_on_the_lab_floor() {
         }),
     );
 }
+
+/// Worst errors of a measurement against the truth: corners (3-D distance), length, width,
+/// height (mm) and omega (deg).
+fn errors(m: &bedscan_pipeline::measurement::Measurement, truth: &Truth) -> [f64; 5] {
+    let t = &truth.bed.as_ref().unwrap().figures;
+    let f = &m.figures;
+    let d = |a: [f64; 3], b: [f64; 3]| (Vector3::from(a) - Vector3::from(b)).norm();
+    let corners = [
+        d(f.a_mm, t.a_mm),
+        d(f.b_mm, t.b_mm),
+        d(f.c_mm, t.c_mm),
+        d(f.d_mm, t.d_mm),
+    ];
+    [
+        corners.iter().cloned().fold(0.0, f64::max),
+        (f.length_mm - t.length_mm).abs(),
+        (f.width_mm - t.width_mm).abs(),
+        (f.height_mm - t.height_mm).abs(),
+        (f.omega_deg - t.omega_deg).abs(),
+    ]
+}
+
+/// The same scenes measured by `bed_corners` from the labels of `segment_bed` and of the
+/// bands plugin. The bar: bands within twice the built-in's error on every figure
+/// (plus 2 mm / 0.02 deg so a sub-millimetre built-in error does not demand the impossible).
+#[test]
+fn bands_measures_within_twice_the_builtin_errors() {
+    use bedscan_stages::{bed_corners::BedCorners, plugin::PluginStage, segment_bed::SegmentBed};
+    let scenes = [
+        (
+            "bay-light-truck.yaml",
+            json!({"region_min": [-1.0, 0.5, -0.5], "region_max": [4.5, 9.5, 4.5], "cab_toward": "-y"}),
+            json!({"length_mm": [3800, 4600], "width_mm": [1900, 2300], "height_mm": [400, 600]}),
+        ),
+        (
+            "bay-heavy-truck.yaml",
+            json!({"region_min": [-1.0, 2.0, -0.5], "region_max": [5.0, 15.0, 4.5], "cab_toward": "-y"}),
+            json!({"length_mm": [9000, 10200], "width_mm": [2200, 2600], "height_mm": [700, 900]}),
+        ),
+        (
+            "paper-lab-foam-bed.yaml",
+            json!({
+                "region_min": [0.0, 0.6, -0.3], "region_max": [3.0, 3.8, 1.5], "cab_toward": "-y",
+                "floor_height_m": [-0.05, 0.05], "board_height_max_m": 0.8,
+            }),
+            json!({"length_mm": [1900, 2100], "width_mm": [1700, 1900], "height_mm": [450, 550]}),
+        ),
+    ];
+    let bands_path = bedscan_plugin::testing::workspace_cdylib("bedscan_bands").unwrap();
+    let mut table = vec![];
+    for (scene, seg_options, sizes) in scenes {
+        if std::env::var("BANDS_SCENE").is_ok_and(|only| !scene.contains(&only)) {
+            continue;
+        }
+        let angles = if scene.starts_with("paper") {
+            [-180.0, 180.0]
+        } else {
+            [-90.0, 90.0]
+        };
+        let (cloud, truth) = world_cloud(scene, angles);
+        let w = &truth.world_from_rotation;
+        let mut corner_options = sizes.clone();
+        corner_options["repark_omega_deg"] = json!(1.0);
+        corner_options["sensor_position"] = json!([w[0][3], w[1][3], w[2][3]]);
+        let corners = stage::<BedCorners>(corner_options);
+        let builtin = run(
+            &stage::<SegmentBed>(seg_options.clone()),
+            Output::cloud((*cloud).clone()),
+        );
+        let mut plugin_options = seg_options.clone();
+        plugin_options["path"] = json!(bands_path);
+        if let Ok(extra) = std::env::var("BANDS_EXTRA") {
+            for (k, v) in
+                serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&extra).unwrap()
+            {
+                plugin_options[k] = v;
+            }
+        }
+        let banded = run(
+            &stage::<PluginStage>(plugin_options),
+            Output::cloud((*cloud).clone()),
+        );
+        let measure = |labelled: Output| {
+            let out = corners.run(&Input::single(labelled), &RunContext::default());
+            out.map(|o| errors(o.measurement.as_ref().unwrap(), &truth))
+        };
+        let (b, p) = (measure(builtin), measure(banded));
+        eprintln!("{scene}\n  segment_bed: {b:?}\n  bands:       {p:?}");
+        table.push((scene, b, p));
+    }
+    eprintln!("worst errors [corner mm, length mm, width mm, height mm, omega deg]");
+    for (scene, b, p) in &table {
+        match (b, p) {
+            (Ok(b), Ok(p)) => {
+                eprintln!("{scene}: segment_bed {b:.3?} / bands {p:.3?}");
+                for k in 0..5 {
+                    let slack = if k == 4 { 0.02 } else { 2.0 };
+                    assert!(
+                        p[k] <= 2.0 * b[k] + slack,
+                        "{scene} figure {k}: bands {} vs segment_bed {}",
+                        p[k],
+                        b[k]
+                    );
+                }
+            }
+            (Ok(_), Err(e)) => {
+                panic!("{scene}: bed_corners measures segment_bed's labels but not bands': {e}")
+            }
+            // Where bed_corners cannot measure the built-in's labels either, there is
+            // nothing to compare against (reported above).
+            (Err(_), _) => eprintln!("{scene}: bed_corners fails with segment_bed too"),
+        }
+    }
+    assert!(
+        table.iter().any(|(_, b, p)| b.is_ok() && p.is_ok()),
+        "no scene was measured by both"
+    );
+}
