@@ -11,6 +11,7 @@ pub(crate) mod bed_scene_test;
 pub mod decode_sick;
 pub mod deskew;
 pub mod plugin;
+pub mod read_las;
 pub mod segment_bed;
 pub mod transform;
 
@@ -20,6 +21,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<decode_sick::DecodeSick>();
     registry.register::<deskew::Deskew>();
     registry.register::<plugin::PluginStage>();
+    registry.register::<read_las::ReadLas>();
     registry.register::<segment_bed::SegmentBed>();
     registry.register::<transform::Transform>();
 }
