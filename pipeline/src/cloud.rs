@@ -210,13 +210,16 @@ impl PointCloud {
 
     /// The points at `indices` (in that order). Columns are gathered in parallel.
     pub fn select(&self, indices: &[u32]) -> Self {
-        fn gather<T: Copy + Send + Sync>(c: &Column<T>, idx: &[u32]) -> Column<T> {
-            idx.par_iter()
-                .map(|&i| c[i as usize])
-                .collect::<Vec<T>>()
-                .into()
+        fn gather<T: Copy + Default + Send + Sync>(c: &Column<T>, idx: &[u32]) -> Column<T> {
+            // Gathered straight into the shared column: no Vec -> Arc copy.
+            let mut out = new_column(idx.len(), T::default());
+            let dst = Arc::get_mut(&mut out).expect("a new column is unique");
+            dst.par_iter_mut()
+                .zip(idx.par_iter())
+                .for_each(|(d, &i)| *d = c[i as usize]);
+            out
         }
-        fn gather_opt<T: Copy + Send + Sync>(
+        fn gather_opt<T: Copy + Default + Send + Sync>(
             c: &Option<Column<T>>,
             idx: &[u32],
         ) -> Option<Column<T>> {

@@ -10,7 +10,7 @@ use bedscan_sick::{encode_scan_into, Channel, DecodeOptions, Dialect, Encoder, S
 use bedscan_stages::decode_sick::DecodeSick;
 use bedscan_stages::deskew::Deskew;
 use bedscan_stages::transform::transform_cloud;
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, Criterion};
 use nalgebra::{Matrix4, Vector3};
 
 const SCANS: usize = 625;
@@ -92,5 +92,58 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
+/// CPU seconds (user + system, all threads) used by this process so far, from
+/// /proc/self/stat. On a shared machine wall time mostly measures the neighbours; CPU time
+/// divided by the 2 cores is what the chain would take alone.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat.rsplit(") ").next()?.split(' ').collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// `BEDSCAN_BENCH_CPU=1 cargo bench -p bedscan-stages --bench scanner_input`: CPU time per
+/// decode + deskew + transform, 30 runs per dialect.
+fn cpu_report() {
+    if std::env::var_os("BEDSCAN_BENCH_CPU").is_none() {
+        return;
+    }
+    let decode = DecodeSick::new(
+        serde_json::from_value(serde_json::json!({ "file": "-" })).unwrap(),
+        &BuildContext::default(),
+    )
+    .unwrap();
+    let deskew = Deskew::new(
+        serde_json::from_value(serde_json::json!({ "ticks_per_rev": 3.6e6 })).unwrap(),
+        &BuildContext::default(),
+    )
+    .unwrap();
+    let m = Matrix4::new_translation(&Vector3::new(-1.7, -1.2, 2.7));
+    for dialect in [Dialect::ColaB, Dialect::ColaA] {
+        let bytes = capture(dialect);
+        let runs = 30;
+        let (c0, w0) = (cpu_seconds().unwrap_or(0.0), std::time::Instant::now());
+        for _ in 0..runs {
+            let cap = bedscan_sick::decode_bytes(&bytes, &DecodeOptions::default()).unwrap();
+            let (cloud, table, _) = decode.build(&cap);
+            let (r, _) = deskew.apply(&cloud, Some(&table)).unwrap();
+            std::hint::black_box(transform_cloud(&r, &m, Frame::World));
+        }
+        let cpu = (cpu_seconds().unwrap_or(0.0) - c0) / runs as f64;
+        let wall = w0.elapsed().as_secs_f64() / runs as f64;
+        println!(
+            "{dialect:?}: CPU {:.1} ms per run (CPU/2 cores = {:.1} ms), wall {:.1} ms",
+            cpu * 1e3,
+            cpu * 500.0,
+            wall * 1e3
+        );
+    }
+}
+
 criterion_group!(benches, bench);
-criterion_main!(benches);
+
+fn main() {
+    cpu_report();
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}
