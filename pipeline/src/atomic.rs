@@ -83,6 +83,15 @@ impl StagedFile {
     /// Renames the file into place.
     pub fn commit(self) -> Result<(), StageError> {
         let target = self.target;
+        // Temporary files are created 0600; an output file gets the usual 0644.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = self
+                .tmp
+                .as_file()
+                .set_permissions(std::fs::Permissions::from_mode(0o644));
+        }
         self.tmp.persist(&target).map_err(|e| {
             StageError::file(&target, format!("cannot rename into place: {}", e.error))
         })?;

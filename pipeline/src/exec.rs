@@ -295,11 +295,12 @@ fn spawn_stage<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
                 }
             },
             Ok(Err(error)) => {
-                return shared.fail(RunError::Stage(StageFailure::new(
-                    spec,
-                    spec.mark.clone(),
-                    error,
-                )))
+                // An option the stage blames is pointed at where it is written.
+                let mark = match &error {
+                    StageError::Param { param, .. } => spec.option_mark(param),
+                    _ => spec.mark.clone(),
+                };
+                return shared.fail(RunError::Stage(StageFailure::new(spec, mark, error)));
             }
             Err(panic) => {
                 let message = panic

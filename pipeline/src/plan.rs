@@ -403,14 +403,16 @@ fn edge_label(plan: &Plan, from: usize, to: usize) -> String {
 
 /// The DAG in Graphviz dot (`bedscan graph --format dot`). Dumps are note-shaped nodes.
 pub fn to_dot(plan: &Plan) -> String {
-    let q = |s: &str| format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""));
+    let esc = |s: &str| s.replace('\\', "\\\\").replace('"', "\\\"");
+    let q = |s: &str| format!("\"{}\"", esc(s));
     let mut out = format!(
         "digraph {} {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];\n",
         q(&plan.pipeline.name)
     );
     for s in &plan.stages {
-        let label = format!("{}\n({})", s.spec.id, s.spec.type_name);
-        out += &format!("  {} [label={}];\n", q(&s.spec.id), q(&label));
+        // `\n` is dot's line break inside a label.
+        let label = format!("\"{}\\n({})\"", esc(&s.spec.id), esc(&s.spec.type_name));
+        out += &format!("  {} [label={label}];\n", q(&s.spec.id));
     }
     for (i, s) in plan.stages.iter().enumerate() {
         for &j in &s.upstream {
