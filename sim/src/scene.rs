@@ -739,3 +739,115 @@ pub(crate) fn finite_in(field: &str, value: f64, lo: f64, hi: f64) -> Result<(),
     }
     Ok(())
 }
+
+/// Builders for scenes made in code (evaluation randomises poses, modes and noise).
+impl Scene {
+    /// A scene with the default sensor (1081 beams, CoLa-B, r = 16.8 mm), the default range
+    /// model (sigma 12 mm) and no objects yet.
+    pub fn new(name: impl Into<String>, platform: Platform, mounting: Mounting) -> Scene {
+        Scene {
+            name: name.into(),
+            description: String::new(),
+            seed: 0,
+            sensor: Sensor::default(),
+            platform,
+            mounting,
+            range: RangeModel::default(),
+            objects: Vec::new(),
+        }
+    }
+    pub fn with_description(mut self, description: impl Into<String>) -> Scene {
+        self.description = description.into();
+        self
+    }
+    pub fn with_seed(mut self, seed: u64) -> Scene {
+        self.seed = seed;
+        self
+    }
+    pub fn with_sensor(mut self, sensor: Sensor) -> Scene {
+        self.sensor = sensor;
+        self
+    }
+    pub fn with_range(mut self, range: RangeModel) -> Scene {
+        self.range = range;
+        self
+    }
+    pub fn with_object(mut self, object: Object) -> Scene {
+        self.objects.push(object);
+        self
+    }
+}
+
+impl Platform {
+    /// A sweep from `start_angle_deg` to `end_angle_deg` at `rate_deg_s`, logged to
+    /// encoder.csv (200 Hz, exact angles), no ripple.
+    pub fn sweep(rate_deg_s: f64, start_angle_deg: f64, end_angle_deg: f64) -> Platform {
+        Platform {
+            rate_deg_s,
+            start_angle_deg,
+            duration_s: None,
+            end_angle_deg: Some(end_angle_deg),
+            ripple: None,
+            encoder: EncoderSpec::default(),
+        }
+    }
+    pub fn with_encoder(mut self, encoder: EncoderSpec) -> Platform {
+        self.encoder = encoder;
+        self
+    }
+}
+
+impl Mounting {
+    /// The rotation centre at `position_m` in W, axis down (hanging), yaw and installation
+    /// errors in degrees.
+    pub fn hanging(position_m: [f64; 3], yaw_deg: f64, roll_deg: f64, pitch_deg: f64) -> Mounting {
+        Mounting {
+            world_from_rotation: None,
+            position_m: Some(position_m),
+            yaw_deg: Some(yaw_deg),
+            roll_deg: Some(roll_deg),
+            pitch_deg: Some(pitch_deg),
+            axis: Some(AxisDirection::Down),
+        }
+    }
+    /// The mounting as a matrix, p_W = world_from_rotation * p_R.
+    pub fn from_matrix(world_from_rotation: &nalgebra::Matrix4<f64>) -> Mounting {
+        Mounting {
+            world_from_rotation: Some(bedscan_pipeline::calibration::to_rows(world_from_rotation)),
+            ..Mounting::default()
+        }
+    }
+}
+
+impl Board {
+    /// A 2 m x 2 m board, 18 mm thick, starting `start_m` along its axis, its bottom edge
+    /// `bottom_m` above the ground, leaning `tilt_deg`.
+    pub fn new(start_m: f64, bottom_m: f64, tilt_deg: f64) -> Board {
+        Board {
+            start_m,
+            width_m: 2.0,
+            height_m: 2.0,
+            bottom_m,
+            thickness_m: board_thickness(),
+            tilt_deg,
+            yaw_deg: 0.0,
+        }
+    }
+}
+
+impl Object {
+    /// The ground plane z = 0.
+    pub fn ground() -> Object {
+        Object::Ground(Ground {
+            rssi: ground_rssi(),
+        })
+    }
+    /// The three-plane calibration target.
+    pub fn calibration_target(x_board: Board, y_board: Board) -> Object {
+        Object::CalibrationTarget(CalibrationTarget {
+            x_board,
+            y_board,
+            rssi: board_rssi(),
+        })
+    }
+}

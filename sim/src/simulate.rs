@@ -26,6 +26,9 @@ use crate::truth::{
 };
 use crate::world::{Plane, World};
 
+/// The per-beam label file [`Simulation::write_dir`] writes (see [`Truth::beam_labels_file`]).
+pub const BEAM_LABELS_FILE: &str = "beam_labels.u8";
+
 /// Per-beam truth, telegram-major (`index = telegram * beams_per_scan + beam`).
 #[derive(Clone, Debug, Default)]
 pub struct BeamTruth {
@@ -514,6 +517,7 @@ fn truth(s: &Setup, counts: Counts, n_scans: usize, last_beam_s: f64) -> Result<
         calibration_target,
         bed: beds.next(),
         other_beds: beds.collect(),
+        beam_labels_file: BEAM_LABELS_FILE.to_string(),
     })
 }
 
@@ -540,8 +544,8 @@ pub fn omega_deg(ab: &Vector3<f64>) -> f64 {
 }
 
 impl Simulation {
-    /// Writes `DIR/capture.cola`, `DIR/encoder.csv` (csv encoder only), `DIR/truth.json` and
-    /// `DIR/scene.yaml`, each atomically.
+    /// Writes `DIR/capture.cola`, `DIR/encoder.csv` (csv encoder only), `DIR/truth.json`,
+    /// `DIR/beam_labels.u8` and `DIR/scene.yaml`, each atomically.
     pub fn write_dir(&self, dir: &Path) -> Result<(), SimError> {
         std::fs::create_dir_all(dir)
             .map_err(|e| SimError::file(dir, format!("cannot create directory: {e}")))?;
@@ -552,6 +556,7 @@ impl Simulation {
         let truth = serde_json::to_string_pretty(&self.truth)
             .map_err(|e| SimError::file(dir.join("truth.json"), e))?;
         write_bytes_atomic(&dir.join("truth.json"), truth.as_bytes())?;
+        write_bytes_atomic(&dir.join(BEAM_LABELS_FILE), &self.beams.label)?;
         write_bytes_atomic(&dir.join("scene.yaml"), self.scene_yaml.as_bytes())?;
         Ok(())
     }

@@ -37,6 +37,11 @@ pub struct Truth {
     /// Beds of further trucks, same keys.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub other_beds: Vec<BedTruth>,
+    /// File next to truth.json with the true label of every beam: one byte (LAS class, 0 =
+    /// no echo, 7 = dust) per beam, in telegram order, `sensor.beams` per telegram; a
+    /// decoded point's label is at `scan_index * beams + beam_index`.
+    #[serde(default)]
+    pub beam_labels_file: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

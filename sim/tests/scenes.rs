@@ -290,3 +290,37 @@ fn bad_scenes_get_errors_that_name_the_place() {
     let e = Scene::from_yaml_str(&text).unwrap_err().to_string();
     assert!(e.contains("platform.encoder.telegram.zero_ticks"), "{e}");
 }
+
+#[test]
+fn scenes_built_in_code_equal_scene_files() {
+    use bedscan_sim::scene::{CsvEncoder, EncoderSpec, Mounting, Platform, RangeModel, Sensor};
+    use bedscan_sim::{Truck, TruckKind};
+    let mut foam = Truck::preset(TruckKind::FoamBed, [0.0, 0.0], -89.98);
+    foam.centre_m = None;
+    foam.corner_a_m = Some([2.3712, 1.2143]);
+    let built = Scene::new(
+        "paper-lab-foam-bed",
+        Platform::sweep(12.0, 0.0, 180.0).with_encoder(EncoderSpec {
+            csv: Some(CsvEncoder {
+                sample_rate_hz: 200.0,
+                tick_deg: 0.001,
+            }),
+            telegram: None,
+        }),
+        Mounting::hanging([1.1043, 1.7903, 2.6966], -89.03, 0.97, -0.55),
+    )
+    .with_description("The paper's foam bed model on the lab floor.")
+    .with_seed(2020)
+    .with_sensor(Sensor {
+        first_stamp_us: 97_000_000,
+        ..Sensor::default()
+    })
+    .with_range(RangeModel {
+        dropout_fraction: 0.005,
+        ..RangeModel::default()
+    })
+    .with_object(Object::Ground(bedscan_sim::scene::Ground { rssi: 70 }))
+    .with_object(Object::Truck(foam));
+    built.validate().unwrap();
+    assert_eq!(built, load("paper-lab-foam-bed.yaml"));
+}

@@ -68,6 +68,8 @@ fn decode_sick_and_deskew_put_every_point_on_its_true_surface() {
         cloud.scan_index.as_ref().unwrap(),
         cloud.beam_index.as_ref().unwrap(),
     );
+    let labels = std::fs::read(dir.path().join(&truth.beam_labels_file)).unwrap();
+    assert_eq!(labels, sim.beams.label);
     let mut worst: f64 = 0.0;
     for i in 0..cloud.len() {
         let p_r = cloud.point(i);
@@ -75,6 +77,7 @@ fn decode_sick_and_deskew_put_every_point_on_its_true_surface() {
         let p_s = scene_from_world * p_w;
         let j = scans[i] as usize * sim.beams.beams_per_scan + beams[i] as usize;
         let object = sim.beams.object[j];
+        assert_ne!(labels[j], 0, "an echo has a label");
         // Distance to the nearest solid of the object the beam hit.
         let d = world
             .primitives
