@@ -1,0 +1,313 @@
+//! A minimal SVG writer: a canvas in pixels and panels that map metres to pixels with one
+//! scale for both axes (a picture of a bed must not stretch it). Written by hand because the
+//! pictures need only dots, lines, text and arcs, and a direct writer keeps the files small.
+
+use std::fmt::Write;
+
+/// Pixel coordinates (SVG: x right, y down).
+pub type Px = (f64, f64);
+
+/// Escapes text for an SVG text node or attribute.
+pub fn escape(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for c in text.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            _ => out.push(c),
+        }
+    }
+    out
+}
+
+/// Text anchor (horizontal alignment).
+#[derive(Clone, Copy)]
+pub enum Anchor {
+    Start,
+    Middle,
+    End,
+}
+
+impl Anchor {
+    fn name(self) -> &'static str {
+        match self {
+            Anchor::Start => "start",
+            Anchor::Middle => "middle",
+            Anchor::End => "end",
+        }
+    }
+}
+
+/// An SVG document being written.
+pub struct Canvas {
+    pub width: f64,
+    pub height: f64,
+    body: String,
+}
+
+impl Canvas {
+    pub fn new(width: f64, height: f64) -> Self {
+        Canvas {
+            width,
+            height,
+            body: String::new(),
+        }
+    }
+
+    /// The finished document.
+    pub fn finish(self) -> String {
+        let mut out = String::with_capacity(self.body.len() + 512);
+        let _ = writeln!(
+            out,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="DejaVu Sans, Helvetica, Arial, sans-serif" font-size="13">"#,
+            w = self.width,
+            h = self.height
+        );
+        let _ = writeln!(out, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        out.push_str(&self.body);
+        out.push_str("</svg>\n");
+        out
+    }
+
+    pub fn raw(&mut self, element: &str) {
+        self.body.push_str(element);
+        self.body.push('\n');
+    }
+
+    /// Text with a white halo, so labels stay legible over dense points.
+    pub fn text(&mut self, at: Px, text: &str, size: f64, anchor: Anchor, style: &str) {
+        let _ = writeln!(
+            self.body,
+            r#"<text x="{:.1}" y="{:.1}" font-size="{size:.0}" text-anchor="{}" paint-order="stroke" stroke="white" stroke-width="3" stroke-linejoin="round" {style}>{}</text>"#,
+            at.0,
+            at.1,
+            anchor.name(),
+            escape(text)
+        );
+    }
+
+    pub fn line(&mut self, a: Px, b: Px, stroke: &str, width: f64, extra: &str) {
+        let _ = writeln!(
+            self.body,
+            r#"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{stroke}" stroke-width="{width}" {extra}/>"#,
+            a.0, a.1, b.0, b.1
+        );
+    }
+
+    pub fn polyline(&mut self, points: &[Px], closed: bool, stroke: &str, width: f64, fill: &str) {
+        let mut d = String::new();
+        for (i, p) in points.iter().enumerate() {
+            let _ = write!(
+                d,
+                "{}{:.1} {:.1}",
+                if i == 0 { "M" } else { " L" },
+                p.0,
+                p.1
+            );
+        }
+        if closed {
+            d.push_str(" Z");
+        }
+        let _ = writeln!(
+            self.body,
+            r#"<path d="{d}" stroke="{stroke}" stroke-width="{width}" fill="{fill}" stroke-linejoin="round"/>"#
+        );
+    }
+
+    /// A line with an arrow head at `b` (and at `a` too when `both`).
+    pub fn arrow(&mut self, a: Px, b: Px, stroke: &str, width: f64, both: bool) {
+        self.line(a, b, stroke, width, "");
+        self.arrow_head(a, b, stroke, width);
+        if both {
+            self.arrow_head(b, a, stroke, width);
+        }
+    }
+
+    fn arrow_head(&mut self, from: Px, tip: Px, colour: &str, width: f64) {
+        let (dx, dy) = (tip.0 - from.0, tip.1 - from.1);
+        let len = (dx * dx + dy * dy).sqrt();
+        if len < 1e-9 {
+            return;
+        }
+        let (ux, uy) = (dx / len, dy / len);
+        let size = 6.0 + 2.0 * width;
+        let back = (tip.0 - ux * size, tip.1 - uy * size);
+        let side = (-uy * size * 0.4, ux * size * 0.4);
+        self.polyline(
+            &[
+                tip,
+                (back.0 + side.0, back.1 + side.1),
+                (back.0 - side.0, back.1 - side.1),
+            ],
+            true,
+            colour,
+            0.5,
+            colour,
+        );
+    }
+
+    pub fn circle(&mut self, at: Px, r: f64, stroke: &str, fill: &str) {
+        let _ = writeln!(
+            self.body,
+            r#"<circle cx="{:.1}" cy="{:.1}" r="{r}" stroke="{stroke}" stroke-width="1.5" fill="{fill}"/>"#,
+            at.0, at.1
+        );
+    }
+
+    pub fn rect(&mut self, at: Px, size: Px, stroke: &str, fill: &str) {
+        let _ = writeln!(
+            self.body,
+            r#"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" stroke="{stroke}" fill="{fill}"/>"#,
+            at.0, at.1, size.0, size.1
+        );
+    }
+
+    /// Dots of one colour, as one path of zero-length round-capped segments (about 12 bytes
+    /// a dot, far smaller than one `<circle>` each).
+    pub fn dots(&mut self, points: &[Px], colour: &str, diameter: f64) {
+        if points.is_empty() {
+            return;
+        }
+        let mut d = String::with_capacity(points.len() * 14);
+        for p in points {
+            let _ = write!(d, "M{:.1} {:.1}h0", p.0, p.1);
+        }
+        let _ = writeln!(
+            self.body,
+            r#"<path d="{d}" stroke="{colour}" stroke-width="{diameter}" stroke-linecap="round" fill="none"/>"#
+        );
+    }
+}
+
+/// A rectangle of the canvas showing metres (u right, v up) at one scale.
+#[derive(Clone, Copy, Debug)]
+pub struct Panel {
+    /// Top-left pixel of the panel's plot area.
+    pub left: f64,
+    pub top: f64,
+    /// Plot area size in pixels.
+    pub width: f64,
+    pub height: f64,
+    /// Pixels per metre, the same along u and v.
+    pub px_per_m: f64,
+    /// The metre coordinates at the plot area's left and top edges.
+    pub u_min: f64,
+    pub v_max: f64,
+}
+
+impl Panel {
+    /// A panel showing `[u_min, u_max] x [v_min, v_max]` metres in at most `max_w x max_h`
+    /// pixels; the plot area takes the aspect ratio of the region.
+    pub fn fit(left: f64, top: f64, max_w: f64, max_h: f64, u: (f64, f64), v: (f64, f64)) -> Self {
+        let du = (u.1 - u.0).max(1e-3);
+        let dv = (v.1 - v.0).max(1e-3);
+        let px_per_m = (max_w / du).min(max_h / dv);
+        Panel {
+            left,
+            top,
+            width: du * px_per_m,
+            height: dv * px_per_m,
+            px_per_m,
+            u_min: u.0,
+            v_max: v.1,
+        }
+    }
+
+    #[inline]
+    pub fn px(&self, u: f64, v: f64) -> Px {
+        (
+            self.left + (u - self.u_min) * self.px_per_m,
+            self.top + (self.v_max - v) * self.px_per_m,
+        )
+    }
+
+    pub fn contains(&self, p: Px) -> bool {
+        p.0 >= self.left
+            && p.0 <= self.left + self.width
+            && p.1 >= self.top
+            && p.1 <= self.top + self.height
+    }
+
+    /// Frames the plot area.
+    pub fn frame(&self, canvas: &mut Canvas) {
+        canvas.rect(
+            (self.left, self.top),
+            (self.width, self.height),
+            "#999",
+            "none",
+        );
+    }
+
+    /// A scale bar of a round length (1, 2 or 5 x 10^k m, about a fifth of the width) in the
+    /// lower-left corner.
+    pub fn scale_bar(&self, canvas: &mut Canvas) {
+        let target_m = self.width / self.px_per_m / 5.0;
+        let len_m = nice_length(target_m);
+        let len_px = len_m * self.px_per_m;
+        let y = self.top + self.height - 14.0;
+        let x = self.left + 14.0;
+        canvas.rect((x - 4.0, y - 20.0), (len_px + 8.0, 28.0), "none", "white");
+        canvas.line((x, y), (x + len_px, y), "black", 3.0, "");
+        canvas.line((x, y - 6.0), (x, y + 4.0), "black", 1.5, "");
+        canvas.line(
+            (x + len_px, y - 6.0),
+            (x + len_px, y + 4.0),
+            "black",
+            1.5,
+            "",
+        );
+        let label = if len_m >= 1.0 {
+            format!("{len_m} m")
+        } else {
+            format!("{:.0} mm", len_m * 1000.0)
+        };
+        canvas.text(
+            (x + len_px / 2.0, y - 7.0),
+            &label,
+            12.0,
+            Anchor::Middle,
+            "",
+        );
+    }
+}
+
+/// The largest of 1, 2, 5 x 10^k not above `target` (and at least 1 mm).
+pub fn nice_length(target: f64) -> f64 {
+    let target = target.max(1e-3);
+    let decade = 10f64.powf(target.log10().floor());
+    [5.0, 2.0, 1.0]
+        .into_iter()
+        .map(|m| m * decade)
+        .find(|&l| l <= target * (1.0 + 1e-9))
+        .unwrap_or(decade)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn panel_keeps_one_scale_and_flips_v() {
+        let p = Panel::fit(10.0, 20.0, 800.0, 800.0, (0.0, 4.0), (0.0, 2.0));
+        assert_eq!(p.px_per_m, 200.0);
+        assert_eq!((p.width, p.height), (800.0, 400.0));
+        assert_eq!(p.px(0.0, 2.0), (10.0, 20.0));
+        assert_eq!(p.px(4.0, 0.0), (810.0, 420.0));
+    }
+
+    #[test]
+    fn nice_lengths() {
+        assert_eq!(nice_length(0.9), 0.5);
+        assert_eq!(nice_length(1.0), 1.0);
+        assert_eq!(nice_length(3.7), 2.0);
+        assert_eq!(nice_length(7.0), 5.0);
+        assert_eq!(nice_length(12.0), 10.0);
+    }
+
+    #[test]
+    fn text_is_escaped() {
+        assert_eq!(escape("a<b & \"c\""), "a&lt;b &amp; &quot;c&quot;");
+    }
+}

@@ -1,0 +1,455 @@
+//! The pictures of a synthetic, exactly known bed: they parse as SVG, keep one scale for both
+//! axes, put the corners where the measurement says, and count every point in the legend.
+
+use bedscan_pipeline::calibration::Calibration;
+use bedscan_pipeline::labels;
+use bedscan_pipeline::measurement::{BedFigures, Measurement};
+use bedscan_pipeline::{Frame, PointCloud};
+use bedscan_render::{bed_side_view, bed_top_view, calibration_view, RenderOptions};
+use nalgebra::{Matrix4, Point3, Vector3};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+type V3 = Vector3<f64>;
+
+struct Bed {
+    a: V3,
+    b: V3,
+    c: V3,
+    d: V3,
+    fwd: V3,
+    left: V3,
+    length: f64,
+    width: f64,
+    height: f64,
+    omega_deg: f64,
+}
+
+impl Bed {
+    /// The paper's foam model size, rear-left corner at `b`, cab toward +y turned by omega.
+    fn new(b: V3, omega_deg: f64) -> Self {
+        let (length, width, height) = (2.0095, 1.8124, 0.5023);
+        let w = omega_deg.to_radians();
+        let fwd = V3::new(-w.sin(), w.cos(), 0.0);
+        let left = V3::z().cross(&fwd);
+        let a = b + fwd * length;
+        Bed {
+            a,
+            b,
+            c: b - left * width,
+            d: a - left * width,
+            fwd,
+            left,
+            length,
+            width,
+            height,
+            omega_deg,
+        }
+    }
+
+    fn measurement(&self) -> Measurement {
+        let mm = |p: V3| [p.x * 1000.0, p.y * 1000.0, p.z * 1000.0];
+        Measurement {
+            figures: BedFigures {
+                a_mm: mm(self.a),
+                b_mm: mm(self.b),
+                c_mm: mm(self.c),
+                d_mm: mm(self.d),
+                length_mm: self.length * 1000.0,
+                width_mm: self.width * 1000.0,
+                height_mm: self.height * 1000.0,
+                omega_deg: self.omega_deg,
+            },
+            repark: false,
+            sigma: BedFigures {
+                length_mm: 1.0,
+                width_mm: 1.0,
+                height_mm: 1.0,
+                omega_deg: 0.01,
+                ..Default::default()
+            },
+            source: "synthetic".into(),
+            quality: serde_json::json!({"height_per_wall_mm": {"front": 502.0, "left": 502.5}}),
+        }
+    }
+
+    /// Floor, four walls, ground around, a cab and dust, labelled, with 5 mm noise.
+    fn cloud(&self, seed: u64) -> PointCloud {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0, 0.005).unwrap();
+        let mut points = Vec::new();
+        let mut label = Vec::new();
+        let mut push = |p: V3, l: u8, rng: &mut ChaCha8Rng| {
+            points.push(p + V3::new(noise.sample(rng), noise.sample(rng), noise.sample(rng)));
+            label.push(l);
+        };
+        let step = 0.02;
+        let grid = |n: f64| (0..=(n / step) as usize).map(move |i| i as f64 * step);
+        for s in grid(self.length) {
+            for t in grid(self.width) {
+                push(
+                    self.b + self.fwd * s - self.left * t,
+                    labels::BED_FLOOR,
+                    &mut rng,
+                );
+            }
+            for h in grid(self.height) {
+                push(
+                    self.b + self.fwd * s + V3::z() * h,
+                    labels::WALL_LEFT,
+                    &mut rng,
+                );
+                push(
+                    self.c + self.fwd * s + V3::z() * h,
+                    labels::WALL_RIGHT,
+                    &mut rng,
+                );
+            }
+        }
+        for t in grid(self.width) {
+            for h in grid(self.height) {
+                push(
+                    self.a - self.left * t + V3::z() * h,
+                    labels::WALL_FRONT,
+                    &mut rng,
+                );
+                push(
+                    self.b - self.left * t + V3::z() * h,
+                    labels::WALL_REAR,
+                    &mut rng,
+                );
+            }
+        }
+        let centre = (self.a + self.c) / 2.0;
+        for _ in 0..20_000 {
+            let p = centre
+                + V3::new(
+                    rng.random_range(-4.0..4.0),
+                    rng.random_range(-4.0..4.0),
+                    0.0,
+                );
+            let inside = (p - self.b).dot(&self.fwd).abs() <= self.length + 1.2
+                && (p - centre).dot(&self.left).abs() <= self.width;
+            if !inside {
+                push(p, labels::GROUND, &mut rng);
+            }
+        }
+        for _ in 0..3_000 {
+            let s = rng.random_range(0.1..1.1);
+            let t = rng.random_range(0.0..self.width);
+            let h = rng.random_range(0.0..1.5);
+            push(
+                self.a + self.fwd * s - self.left * t + V3::z() * h,
+                labels::CAB,
+                &mut rng,
+            );
+        }
+        for _ in 0..200 {
+            push(
+                centre
+                    + V3::new(
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(0.0..2.0),
+                    ),
+                labels::NOISE,
+                &mut rng,
+            );
+        }
+        let mut cloud = PointCloud::from_points(Frame::World, &points);
+        cloud.label = Some(label.into());
+        cloud
+    }
+}
+
+fn parse(svg: &str) -> roxmltree::Document<'_> {
+    roxmltree::Document::parse(svg).unwrap_or_else(|e| panic!("not well-formed SVG: {e}"))
+}
+
+fn texts(doc: &roxmltree::Document) -> Vec<String> {
+    doc.descendants()
+        .filter(|n| n.has_tag_name("text"))
+        .filter_map(|n| n.text().map(str::to_string))
+        .collect()
+}
+
+fn attr(node: &roxmltree::Node, name: &str) -> f64 {
+    node.attribute(name)
+        .unwrap_or_else(|| panic!("no {name}"))
+        .parse()
+        .unwrap()
+}
+
+/// Number of dots drawn: each dot is one `M... h0` in a round-capped path.
+fn dot_count(doc: &roxmltree::Document) -> usize {
+    doc.descendants()
+        .filter(|n| n.has_tag_name("path") && n.attribute("stroke-linecap") == Some("round"))
+        .map(|n| n.attribute("d").unwrap().matches("h0").count())
+        .sum()
+}
+
+#[test]
+fn top_view_puts_corners_where_the_measurement_says_at_one_scale() {
+    let bed = Bed::new(V3::new(2.0, 1.0, 0.0), 3.0);
+    let cloud = bed.cloud(7);
+    let svg = bed_top_view(&cloud, &bed.measurement(), &RenderOptions::default()).unwrap();
+    let doc = parse(&svg);
+    assert_eq!(doc.root_element().tag_name().name(), "svg");
+
+    // The four corner markers, in A, B, C, D order.
+    let corners: Vec<(f64, f64)> = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("circle") && n.attribute("fill") == Some("yellow"))
+        .map(|n| (attr(&n, "cx"), attr(&n, "cy")))
+        .collect();
+    assert_eq!(corners.len(), 4);
+    let px_per_m = (corners[0].0 - corners[1].0).hypot(corners[0].1 - corners[1].1) / bed.length;
+    // Same scale across the bed (no stretch), and y drawn upward.
+    let across = (corners[0].0 - corners[3].0).hypot(corners[0].1 - corners[3].1) / bed.width;
+    assert!(
+        (across / px_per_m - 1.0).abs() < 2e-3,
+        "aspect ratio {}",
+        across / px_per_m
+    );
+    let ab = bed.b - bed.a;
+    let ab_px = (corners[1].0 - corners[0].0, corners[1].1 - corners[0].1);
+    assert!((ab_px.0 / px_per_m - ab.x).abs() < 2e-3 && (ab_px.1 / px_per_m + ab.y).abs() < 2e-3);
+
+    let t = texts(&doc);
+    for expected in [
+        "A",
+        "B",
+        "C",
+        "D",
+        "length 2009.5 mm",
+        "width 1812.4 mm",
+        "omega = 3.00 deg",
+    ] {
+        assert!(t.iter().any(|s| s == expected), "missing text {expected:?}");
+    }
+    // The legend counts every point of each label, not the decimated dots.
+    let floor = cloud
+        .label
+        .as_ref()
+        .unwrap()
+        .iter()
+        .filter(|&&l| l == labels::BED_FLOOR)
+        .count();
+    assert!(t.contains(&format!("bed floor (64): {floor} pts")), "{t:?}");
+    assert!(t.iter().any(|s| s.starts_with("front wall (65)")));
+    // Decimation: fewer dots than points, but every label is drawn.
+    let dots = dot_count(&doc);
+    assert!(
+        dots > 1000 && dots < cloud.len(),
+        "{dots} dots for {} points",
+        cloud.len()
+    );
+    assert!(svg.len() < 2_000_000, "{} bytes", svg.len());
+}
+
+#[test]
+fn omega_arc_turns_the_right_way() {
+    // Omega is counter-clockwise from +y: the arc ends left of the +y line for omega > 0
+    // and right of it for omega < 0 (x grows to the right in the picture).
+    for omega in [4.0, -4.0] {
+        let bed = Bed::new(V3::new(0.0, 0.0, 0.0), omega);
+        let svg =
+            bed_top_view(&bed.cloud(1), &bed.measurement(), &RenderOptions::default()).unwrap();
+        let doc = parse(&svg);
+        let arc = doc
+            .descendants()
+            .find(|n| n.has_tag_name("path") && n.attribute("d").is_some_and(|d| d.contains(" A")))
+            .expect("an arc");
+        let d = arc.attribute("d").unwrap();
+        let nums: Vec<f64> = d
+            .replace(['M', 'A'], " ")
+            .split_whitespace()
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let (start_x, end_x) = (nums[0], nums[nums.len() - 2]);
+        assert_eq!(end_x < start_x, omega > 0.0, "omega {omega}: arc {d}");
+    }
+}
+
+#[test]
+fn side_view_shows_the_height_at_the_same_scale_as_the_length() {
+    let bed = Bed::new(V3::new(-1.0, 3.0, 0.0), 1.0);
+    let svg = bed_side_view(&bed.cloud(3), &bed.measurement(), &RenderOptions::default()).unwrap();
+    let doc = parse(&svg);
+    let t = texts(&doc);
+    assert!(
+        t.iter().filter(|s| *s == "height 502.3 mm").count() == 2,
+        "{t:?}"
+    );
+    assert!(
+        t.iter().any(|s| s.contains("front board: 502.0 mm")),
+        "{t:?}"
+    );
+    let floor: Vec<_> = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("line") && n.attribute("stroke") == Some("#1f78b4"))
+        .collect();
+    let tops: Vec<_> = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("line") && n.attribute("stroke-dasharray") == Some("8 4"))
+        .collect();
+    assert_eq!((floor.len(), tops.len()), (2, 2));
+    // The first panel looks at the bed from its side: the floor line spans the length.
+    let floor_px = attr(&floor[0], "x2") - attr(&floor[0], "x1");
+    let rise_px = attr(&floor[0], "y1") - attr(&tops[0], "y1");
+    assert!(
+        (rise_px / floor_px - bed.height / bed.length).abs() < 2e-3,
+        "{rise_px} / {floor_px}"
+    );
+    let floor_px = attr(&floor[1], "x2") - attr(&floor[1], "x1");
+    let rise_px = attr(&floor[1], "y1") - attr(&tops[1], "y1");
+    assert!(
+        (rise_px / floor_px - bed.height / bed.width).abs() < 2e-3,
+        "{rise_px} / {floor_px}"
+    );
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let bed = Bed::new(V3::zeros(), 0.0);
+    let mut cloud = bed.cloud(2);
+    let mut m = bed.measurement();
+    let opts = RenderOptions::default();
+    cloud.frame = Frame::Rotation;
+    let e = bed_top_view(&cloud, &m, &opts).unwrap_err().to_string();
+    assert!(e.contains("frame W") && e.contains("got frame R"), "{e}");
+    cloud.frame = Frame::World;
+    m.figures.c_mm[1] = f64::NAN;
+    let e = bed_side_view(&cloud, &m, &opts).unwrap_err().to_string();
+    assert!(e.contains("corner C"), "{e}");
+    // An empty cloud still gives a picture of the measurement; so does a NaN point.
+    let m = bed.measurement();
+    let empty = PointCloud::from_xyz(Frame::World, vec![], vec![], vec![]);
+    parse(&bed_top_view(&empty, &m, &opts).unwrap());
+    parse(&bed_side_view(&empty, &m, &opts).unwrap());
+    let nan = PointCloud::from_xyz(Frame::World, vec![f32::NAN], vec![0.0], vec![0.0]);
+    parse(&bed_top_view(&nan, &m, &opts).unwrap());
+}
+
+/// A calibration target in W (ground z = 0, a board on y = 0 leaning 2 deg, a board on
+/// x = 0), moved to R by a known pose, with plane ids as RANSAC would give them.
+fn calibration_scene() -> (PointCloud, Calibration) {
+    // The sensor (R's origin) above the positive octant of W, as the calibration rules make it.
+    let world_from_rotation = Matrix4::new_translation(&V3::new(1.5, 1.2, 2.6))
+        * Matrix4::new_rotation(V3::new(0.01, -0.02, 0.7));
+    let rotation_from_world = world_from_rotation.try_inverse().unwrap();
+    let lean = 2f64.to_radians();
+    let mut points = Vec::new();
+    let mut ids = Vec::new();
+    for i in 0..60 {
+        for j in 0..60 {
+            let (s, t) = (i as f64 * 0.05, j as f64 * 0.05);
+            points.push(V3::new(s - 0.5, t - 0.5, 0.0));
+            ids.push(1u16);
+            points.push(V3::new(s, t * 0.7 * lean.sin(), 0.3 + t * 0.7 * lean.cos()));
+            ids.push(2);
+            points.push(V3::new(0.0, s, 0.3 + t * 0.7));
+            ids.push(3);
+        }
+    }
+    points.push(V3::new(1.0, 1.0, 1.0));
+    ids.push(0);
+    let in_r: Vec<V3> = points
+        .iter()
+        .map(|p| {
+            rotation_from_world
+                .transform_point(&Point3::from(*p))
+                .coords
+        })
+        .collect();
+    let cloud = PointCloud::from_points(Frame::Rotation, &in_r).with_plane_ids(ids);
+    (
+        cloud,
+        Calibration::from_world_from_rotation(world_from_rotation),
+    )
+}
+
+#[test]
+fn calibration_view_names_the_planes_by_the_axes_of_w() {
+    let (cloud, cal) = calibration_scene();
+    let svg = calibration_view(&cloud, &cal, &RenderOptions::default()).unwrap();
+    let doc = parse(&svg);
+    let t = texts(&doc);
+    for expected in [
+        "plane 1 (ground): 3600 pts",
+        "plane 2 (board over the x axis): 3600 pts",
+        "plane 3 (board over the y axis): 3600 pts",
+        "on no plane: 1 pts",
+    ] {
+        assert!(
+            t.iter().any(|s| s == expected),
+            "missing {expected:?} in {t:?}"
+        );
+    }
+    // The leaning board is reported as leaning.
+    let lean = t.iter().find(|s| s.starts_with("plane 2:")).unwrap();
+    assert!(lean.contains("normal 2.00 deg from y"), "{lean}");
+    assert!(
+        t.iter().any(|s| s.starts_with("plane 3: x = 0.0 mm")),
+        "{t:?}"
+    );
+    // Three of the four views draw the W axes as arrows (x_W in the top, front, axonometric).
+    assert_eq!(t.iter().filter(|s| *s == "x_W").count(), 3);
+    // The same picture from the cloud already in W.
+    let w = cal.world_from_rotation();
+    let in_w: Vec<V3> = (0..cloud.len())
+        .map(|i| w.transform_point(&Point3::from(cloud.point(i))).coords)
+        .collect();
+    let cloud_w = PointCloud::from_points(Frame::World, &in_w)
+        .with_plane_ids(cloud.plane_id.as_ref().unwrap().to_vec());
+    let t_w = texts(&parse(
+        &calibration_view(&cloud_w, &cal, &RenderOptions::default()).unwrap(),
+    ));
+    assert_eq!(
+        t.iter()
+            .filter(|s| s.starts_with("plane"))
+            .collect::<Vec<_>>(),
+        t_w.iter()
+            .filter(|s| s.starts_with("plane"))
+            .collect::<Vec<_>>()
+    );
+    let mut lidar = cloud.clone();
+    lidar.frame = Frame::Lidar;
+    assert!(calibration_view(&lidar, &cal, &RenderOptions::default())
+        .unwrap_err()
+        .to_string()
+        .contains("frame L"));
+}
+
+/// Writes the pictures of the synthetic scenes when BEDSCAN_RENDER_OUT is set (to look at
+/// them); otherwise only checks they can be written.
+#[test]
+fn pictures_write_atomically() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::env::var_os("BEDSCAN_RENDER_OUT")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| dir.path().to_path_buf());
+    let bed = Bed::new(V3::new(2.0, 1.0, 0.0), 3.0);
+    let cloud = bed.cloud(7);
+    let opts = RenderOptions::default();
+    bedscan_render::write_svg(
+        &out.join("top.svg"),
+        &bed_top_view(&cloud, &bed.measurement(), &opts).unwrap(),
+    )
+    .unwrap();
+    bedscan_render::write_svg(
+        &out.join("side.svg"),
+        &bed_side_view(&cloud, &bed.measurement(), &opts).unwrap(),
+    )
+    .unwrap();
+    let (cal_cloud, cal) = calibration_scene();
+    bedscan_render::write_svg(
+        &out.join("calibration.svg"),
+        &calibration_view(&cal_cloud, &cal, &opts).unwrap(),
+    )
+    .unwrap();
+    for name in ["top.svg", "side.svg", "calibration.svg"] {
+        parse(&std::fs::read_to_string(out.join(name)).unwrap());
+    }
+}
