@@ -73,12 +73,12 @@ pub fn run(args: Args) -> Result<(), Failure> {
         return Err(Failure::invalid(format!("--speedup {}: must be a number >= 1", args.speedup)));
     }
     let t0 = Instant::now();
+    let cal_scene = load_scene(&bundled(&args.calibration_scene), args.speedup)?;
+    let truck_scene = load_scene(&bundled(&args.truck_scene), args.speedup)?;
     let out = args.out.clone();
     std::fs::create_dir_all(&out).map_err(|e| Failure::run(format!("{}: cannot create: {e}", out.display())))?;
 
     // 1. The two sweeps, simulated side by side.
-    let cal_scene = load_scene(&bundled(&args.calibration_scene), args.speedup)?;
-    let truck_scene = load_scene(&bundled(&args.truck_scene), args.speedup)?;
     let (cal_sim, truck_sim) = rayon::join(|| bedscan_sim::simulate(&cal_scene), || bedscan_sim::simulate(&truck_scene));
     let cal_sim = cal_sim.map_err(|e| Failure::run(format!("simulating {}: {e}", args.calibration_scene.display())))?;
     let truck_sim = truck_sim.map_err(|e| Failure::run(format!("simulating {}: {e}", args.truck_scene.display())))?;
