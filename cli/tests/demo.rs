@@ -29,9 +29,15 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&run.stdout);
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(run.status.success(), "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
+    assert!(
+        run.status.success(),
+        "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
     for figure in ["length", "width", "height", "A x", "omega"] {
-        assert!(stdout.contains(figure), "table row {figure} missing:\n{stdout}");
+        assert!(
+            stdout.contains(figure),
+            "table row {figure} missing:\n{stdout}"
+        );
     }
 
     // The comparison: every figure within its reported 1-sigma times 4, plus 1 mm for the
@@ -40,11 +46,21 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
     let rows = demo["rows"].as_array().expect("rows");
     assert_eq!(rows.len(), 7);
     for row in rows {
-        let (name, error, sigma) = (row["figure"].as_str().unwrap(), row["error"].as_f64().unwrap(), row["sigma"].as_f64().unwrap());
+        let (name, error, sigma) = (
+            row["figure"].as_str().unwrap(),
+            row["error"].as_f64().unwrap(),
+            row["sigma"].as_f64().unwrap(),
+        );
         let unit = row["unit"].as_str().unwrap();
         let floor = if unit == "deg" { 0.005 } else { 1.0 };
-        assert!(sigma.is_finite() && sigma > 0.0 && sigma < if unit == "deg" { 0.2 } else { 20.0 }, "{name}: sigma {sigma}");
-        assert!(error.abs() <= 4.0 * sigma + floor, "{name}: error {error} {unit} against 1-sigma {sigma}");
+        assert!(
+            sigma.is_finite() && sigma > 0.0 && sigma < if unit == "deg" { 0.2 } else { 20.0 },
+            "{name}: sigma {sigma}"
+        );
+        assert!(
+            error.abs() <= 4.0 * sigma + floor,
+            "{name}: error {error} {unit} against 1-sigma {sigma}"
+        );
     }
     let cal = &demo["calibration"];
     assert!(cal["rotation_error_deg"].as_f64().unwrap() < 0.05, "{cal}");
@@ -55,7 +71,10 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
     // Both runs' reports, with the measurement in the truck's.
     read_json(&out.join("calibration/report.json"));
     let report = read_json(&out.join("truck/report.json")).to_string();
-    assert!(report.contains("\"length_mm\""), "no measurement in the truck report");
+    assert!(
+        report.contains("\"length_mm\""),
+        "no measurement in the truck report"
+    );
     bedscan_pipeline::calibration::Calibration::load(&out.join("calibration.yaml")).unwrap();
 
     // LAS dumps read back: raw >= cleaned, segmented in W with the bed's labels.
@@ -65,8 +84,18 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
     assert!(!cleaned.is_empty() && cleaned.len() <= raw.len());
     assert_eq!(segmented.frame, Frame::World);
     let seg_labels = segmented.label.as_ref().expect("classification");
-    for l in [labels::BED_FLOOR, labels::WALL_FRONT, labels::WALL_REAR, labels::WALL_LEFT, labels::WALL_RIGHT] {
-        assert!(seg_labels.contains(&l), "no point labelled {l} ({:?})", labels::name(l));
+    for l in [
+        labels::BED_FLOOR,
+        labels::WALL_FRONT,
+        labels::WALL_REAR,
+        labels::WALL_LEFT,
+        labels::WALL_RIGHT,
+    ] {
+        assert!(
+            seg_labels.contains(&l),
+            "no point labelled {l} ({:?})",
+            labels::name(l)
+        );
     }
     let planes = bedscan_pipeline::las::read_las(&out.join("calibration-planes.las")).unwrap();
     assert!(planes.plane_id.is_some());
@@ -81,8 +110,15 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
     let length = demo["measurement"]["length_mm"].as_f64().unwrap();
     assert!(top.contains(&format!("length {length:.1} mm")));
     let calib = std::fs::read_to_string(out.join("calibration.svg")).unwrap();
-    for plane in ["(ground)", "(board over the x axis)", "(board over the y axis)"] {
-        assert!(calib.contains(plane), "calibration picture does not name {plane}");
+    for plane in [
+        "(ground)",
+        "(board over the x axis)",
+        "(board over the y axis)",
+    ] {
+        assert!(
+            calib.contains(plane),
+            "calibration picture does not name {plane}"
+        );
     }
 }
 

@@ -699,25 +699,26 @@ pub fn bed_side_view(
     Ok(canvas.finish())
 }
 
-/// Per-wall heights if the measurement's quality block has them (any object whose keys
-/// name walls and whose values are numbers, or objects with a `height_mm`).
+/// Per-wall heights if the measurement's quality block has them: any object under a key
+/// with "height" in its name whose values are numbers (mm) or objects with a `height_mm`.
 fn wall_height_lines(m: &Measurement) -> Vec<String> {
     let mut out = Vec::new();
     let Some(quality) = m.quality.as_object() else {
         return out;
     };
     for (key, value) in quality {
-        if !key.contains("height") {
+        let Some(walls) = value.as_object().filter(|_| key.contains("height")) else {
             continue;
-        }
-        if let Some(walls) = value.as_object() {
-            for (wall, v) in walls {
-                let mm = v
-                    .as_f64()
-                    .or_else(|| v.get("height_mm").and_then(|h| h.as_f64()));
-                if let Some(mm) = mm {
-                    out.push(format!("  {wall} board: {mm:.1} mm"));
+        };
+        for (wall, v) in walls {
+            let mm = v
+                .as_f64()
+                .or_else(|| v.get("height_mm").and_then(|h| h.as_f64()));
+            if let Some(mm) = mm {
+                if out.is_empty() {
+                    out.push("board height per wall:".to_string());
                 }
+                out.push(format!("  {wall}: {mm:.1} mm"));
             }
         }
     }

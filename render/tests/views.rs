@@ -282,10 +282,7 @@ fn side_view_shows_the_height_at_the_same_scale_as_the_length() {
         t.iter().filter(|s| *s == "height 502.3 mm").count() == 2,
         "{t:?}"
     );
-    assert!(
-        t.iter().any(|s| s.contains("front board: 502.0 mm")),
-        "{t:?}"
-    );
+    assert!(t.iter().any(|s| s.contains("front: 502.0 mm")), "{t:?}");
     let floor: Vec<_> = doc
         .descendants()
         .filter(|n| n.has_tag_name("line") && n.attribute("stroke") == Some("#1f78b4"))

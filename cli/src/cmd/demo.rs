@@ -70,27 +70,44 @@ fn bundled(path: &Path) -> PathBuf {
 
 pub fn run(args: Args) -> Result<(), Failure> {
     if !(args.speedup.is_finite() && args.speedup >= 1.0) {
-        return Err(Failure::invalid(format!("--speedup {}: must be a number >= 1", args.speedup)));
+        return Err(Failure::invalid(format!(
+            "--speedup {}: must be a number >= 1",
+            args.speedup
+        )));
     }
     let t0 = Instant::now();
     let cal_scene = load_scene(&bundled(&args.calibration_scene), args.speedup)?;
     let truck_scene = load_scene(&bundled(&args.truck_scene), args.speedup)?;
     let out = args.out.clone();
-    std::fs::create_dir_all(&out).map_err(|e| Failure::run(format!("{}: cannot create: {e}", out.display())))?;
+    std::fs::create_dir_all(&out)
+        .map_err(|e| Failure::run(format!("{}: cannot create: {e}", out.display())))?;
 
     // 1. The two sweeps, simulated side by side.
-    let (cal_sim, truck_sim) = rayon::join(|| bedscan_sim::simulate(&cal_scene), || bedscan_sim::simulate(&truck_scene));
-    let cal_sim = cal_sim.map_err(|e| Failure::run(format!("simulating {}: {e}", args.calibration_scene.display())))?;
-    let truck_sim = truck_sim.map_err(|e| Failure::run(format!("simulating {}: {e}", args.truck_scene.display())))?;
+    let (cal_sim, truck_sim) = rayon::join(
+        || bedscan_sim::simulate(&cal_scene),
+        || bedscan_sim::simulate(&truck_scene),
+    );
+    let cal_sim = cal_sim.map_err(|e| {
+        Failure::run(format!(
+            "simulating {}: {e}",
+            args.calibration_scene.display()
+        ))
+    })?;
+    let truck_sim = truck_sim
+        .map_err(|e| Failure::run(format!("simulating {}: {e}", args.truck_scene.display())))?;
     let cal_dir = out.join("sweeps/calibration");
     let truck_dir = out.join("sweeps/truck");
     for (sim, dir) in [(&cal_sim, &cal_dir), (&truck_sim, &truck_dir)] {
-        sim.write_dir(dir).map_err(|e| Failure::run(format!("writing {}: {e}", dir.display())))?;
+        sim.write_dir(dir)
+            .map_err(|e| Failure::run(format!("writing {}: {e}", dir.display())))?;
     }
     let t_sim = t0.elapsed().as_secs_f64();
     println!(
         "bedscan demo: simulated `{}` ({} beams) and `{}` ({} beams) in {t_sim:.2} s",
-        cal_sim.truth.scene, cal_sim.truth.counts.beams, truck_sim.truth.scene, truck_sim.truth.counts.beams
+        cal_sim.truth.scene,
+        cal_sim.truth.counts.beams,
+        truck_sim.truth.scene,
+        truck_sim.truth.counts.beams
     );
 
     // 2. Calibration: the pipeline writes the calibration file the truck pipeline reads.
@@ -137,35 +154,58 @@ pub fn run(args: Args) -> Result<(), Failure> {
         args.threads,
     )?;
     let t_truck = t2.elapsed().as_secs_f64();
-    let measurement = find_output(&truck_run, |o| o.measurement.clone())
-        .ok_or_else(|| Failure::run(format!("{}: no stage produced a measurement", args.truck_pipeline.display())))?;
-    let truth = truck_sim
-        .truth
-        .bed
-        .as_ref()
-        .ok_or_else(|| Failure::run(format!("{}: the scene has no truck bed", args.truck_scene.display())))?;
+    let measurement = find_output(&truck_run, |o| o.measurement.clone()).ok_or_else(|| {
+        Failure::run(format!(
+            "{}: no stage produced a measurement",
+            args.truck_pipeline.display()
+        ))
+    })?;
+    let truth = truck_sim.truth.bed.as_ref().ok_or_else(|| {
+        Failure::run(format!(
+            "{}: the scene has no truck bed",
+            args.truck_scene.display()
+        ))
+    })?;
     let rows = table_rows(&measurement, &truth.figures);
-    println!("truck `{}` ({t_truck:.2} s), measured against the simulator's truth:", truth.truck_kind);
+    println!(
+        "truck `{}` ({t_truck:.2} s), measured against the simulator's truth:",
+        truth.truck_kind
+    );
     print!("{}", format_table(&rows));
     println!("  (the paper's worst errors, Table 3: length 15.3, width 14.1, height 12.0, A 16.8 mm, omega 0.18 deg)");
     if measurement.repark {
-        println!("  repark: |omega| is over the truck type's threshold: the truck must be re-parked");
+        println!(
+            "  repark: |omega| is over the truck type's threshold: the truck must be re-parked"
+        );
     }
 
     // 4. Pictures of what was measured.
     let mut files: Vec<PathBuf> = vec![];
     let opts = RenderOptions::default();
     let segmented = find_output(&truck_run, |o| {
-        o.cloud.clone().filter(|c| c.frame == Frame::World && c.label.is_some() && o.measurement.is_none())
+        o.cloud
+            .clone()
+            .filter(|c| c.frame == Frame::World && c.label.is_some() && o.measurement.is_none())
     });
     if let Some(cloud) = &segmented {
-        files.push(picture(&out.join("bed-top.svg"), bedscan_render::bed_top_view(cloud, &measurement, &opts))?);
-        files.push(picture(&out.join("bed-side.svg"), bedscan_render::bed_side_view(cloud, &measurement, &opts))?);
+        files.push(picture(
+            &out.join("bed-top.svg"),
+            bedscan_render::bed_top_view(cloud, &measurement, &opts),
+        )?);
+        files.push(picture(
+            &out.join("bed-side.svg"),
+            bedscan_render::bed_side_view(cloud, &measurement, &opts),
+        )?);
     } else {
         eprintln!("warning: the truck pipeline has no labelled cloud in W: no bed pictures");
     }
-    if let Some(planes_cloud) = find_output(&cal_run, |o| o.cloud.clone().filter(|c| c.plane_id.is_some())) {
-        files.push(picture(&out.join("calibration.svg"), bedscan_render::calibration_view(&planes_cloud, &calibration, &opts))?);
+    if let Some(planes_cloud) = find_output(&cal_run, |o| {
+        o.cloud.clone().filter(|c| c.plane_id.is_some())
+    }) {
+        files.push(picture(
+            &out.join("calibration.svg"),
+            bedscan_render::calibration_view(&planes_cloud, &calibration, &opts),
+        )?);
     }
 
     // 5. demo.json: the comparison, next to the two report.json.
@@ -191,11 +231,16 @@ pub fn run(args: Args) -> Result<(), Failure> {
     });
     let demo_json = out.join("demo.json");
     let text = serde_json::to_string_pretty(&summary).map_err(Failure::run)?;
-    bedscan_pipeline::atomic::write_bytes_atomic(&demo_json, text.as_bytes()).map_err(Failure::run)?;
+    bedscan_pipeline::atomic::write_bytes_atomic(&demo_json, text.as_bytes())
+        .map_err(Failure::run)?;
     files.push(demo_json);
     for run in [&cal_run, &truck_run] {
         files.extend(run.report_path.iter().cloned());
-        files.extend(run.records.iter().filter_map(|r| r.dump.as_ref().map(|d| d.path.clone())));
+        files.extend(
+            run.records
+                .iter()
+                .filter_map(|r| r.dump.as_ref().map(|d| d.path.clone())),
+        );
     }
     files.push(calibration_file);
     println!("wrote:");
@@ -207,7 +252,8 @@ pub fn run(args: Args) -> Result<(), Failure> {
 }
 
 fn load_scene(path: &Path, speedup: f64) -> Result<Scene, Failure> {
-    let mut scene = Scene::load(path).map_err(|e| Failure::invalid(format!("{}: {e}", path.display())))?;
+    let mut scene =
+        Scene::load(path).map_err(|e| Failure::invalid(format!("{}: {e}", path.display())))?;
     if speedup != 1.0 {
         // Same angles, `speedup` times faster: fewer scans, so a quicker run.
         scene.platform.rate_deg_s *= speedup;
@@ -225,8 +271,15 @@ fn load_scene(path: &Path, speedup: f64) -> Result<Scene, Failure> {
 /// `capture` and `encoder` params for a simulated sweep (encoder empty when the angle is in
 /// the telegrams).
 fn sweep_params(dir: &Path, sim: &Simulation) -> Vec<String> {
-    let encoder = if sim.encoder_csv.is_some() { dir.join("encoder.csv").display().to_string() } else { String::new() };
-    vec![format!("capture={}", dir.join("capture.cola").display()), format!("encoder={encoder}")]
+    let encoder = if sim.encoder_csv.is_some() {
+        dir.join("encoder.csv").display().to_string()
+    } else {
+        String::new()
+    };
+    vec![
+        format!("capture={}", dir.join("capture.cola").display()),
+        format!("encoder={encoder}"),
+    ]
 }
 
 /// Loads, plans and runs a pipeline, with a LAS dump for the first stage of each listed type.
@@ -240,7 +293,11 @@ fn run_pipeline(
     let registry = bedscan_stages::builtin_registry();
     let mut pipeline = Pipeline::load(path, sets)?;
     for (type_name, dump) in dumps {
-        if let Some(stage) = pipeline.stages.iter_mut().find(|s| s.type_name == *type_name) {
+        if let Some(stage) = pipeline
+            .stages
+            .iter_mut()
+            .find(|s| s.type_name == *type_name)
+        {
             let mark = stage.mark.clone();
             stage.dump = Some((dump.clone(), mark));
         }
@@ -249,17 +306,31 @@ fn run_pipeline(
     for w in &plan.warnings {
         eprintln!("warning: {w}");
     }
-    let options = RunOptions { out_dir: Some(out_dir.to_path_buf()), progress: true, threads };
-    plan.run(&options).map_err(|e| Failure::run(format!("{}: {e}", path.display())))
+    let options = RunOptions {
+        out_dir: Some(out_dir.to_path_buf()),
+        progress: true,
+        threads,
+    };
+    plan.run(&options)
+        .map_err(|e| Failure::run(format!("{}: {e}", path.display())))
 }
 
 /// The first value `get` finds in a run's outputs, in pipeline-file order from the last
 /// stage back (the most processed value wins).
-fn find_output<T>(run: &RunResult, get: impl Fn(&bedscan_pipeline::Output) -> Option<Arc<T>>) -> Option<Arc<T>> {
-    run.records.iter().rev().find_map(|r| run.outputs.get(&r.id).and_then(|o| get(o)))
+fn find_output<T>(
+    run: &RunResult,
+    get: impl Fn(&bedscan_pipeline::Output) -> Option<Arc<T>>,
+) -> Option<Arc<T>> {
+    run.records
+        .iter()
+        .rev()
+        .find_map(|r| run.outputs.get(&r.id).and_then(|o| get(o)))
 }
 
-fn picture(path: &Path, svg: Result<String, bedscan_pipeline::StageError>) -> Result<PathBuf, Failure> {
+fn picture(
+    path: &Path,
+    svg: Result<String, bedscan_pipeline::StageError>,
+) -> Result<PathBuf, Failure> {
     let svg = svg.map_err(|e| Failure::run(format!("{}: {e}", path.display())))?;
     bedscan_render::write_svg(path, &svg).map_err(Failure::run)?;
     Ok(path.to_path_buf())
@@ -279,8 +350,13 @@ fn compare_calibration(cal: &Calibration, truth: &Truth) -> CalibrationCheck {
     let r_tru: Matrix3<f64> = tru.fixed_view::<3, 3>(0, 0).into_owned();
     let cos = (((r_est * r_tru.transpose()).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
     let o_est: Vector3<f64> = cal.origin_in_rotation();
-    let o_tru: Vector3<f64> = from_rows(&truth.rotation_from_world).fixed_view::<3, 1>(0, 3).into_owned();
-    CalibrationCheck { rotation_error_deg: cos.acos().to_degrees(), origin_error_mm: (o_est - o_tru).norm() * 1000.0 }
+    let o_tru: Vector3<f64> = from_rows(&truth.rotation_from_world)
+        .fixed_view::<3, 1>(0, 3)
+        .into_owned();
+    CalibrationCheck {
+        rotation_error_deg: cos.acos().to_degrees(),
+        origin_error_mm: (o_est - o_tru).norm() * 1000.0,
+    }
 }
 
 /// One line of the Table-3-like comparison.
@@ -294,7 +370,13 @@ struct Row {
 
 fn table_rows(m: &Measurement, truth: &bedscan_pipeline::measurement::BedFigures) -> Vec<Row> {
     let (f, s) = (&m.figures, &m.sigma);
-    let row = |name, unit, measured, truth, sigma| Row { name, unit, measured, truth, sigma };
+    let row = |name, unit, measured, truth, sigma| Row {
+        name,
+        unit,
+        measured,
+        truth,
+        sigma,
+    };
     vec![
         row("length", "mm", f.length_mm, truth.length_mm, s.length_mm),
         row("width", "mm", f.width_mm, truth.width_mm, s.width_mm),
@@ -307,7 +389,10 @@ fn table_rows(m: &Measurement, truth: &bedscan_pipeline::measurement::BedFigures
 }
 
 fn format_table(rows: &[Row]) -> String {
-    let mut t = format!("  {:<8} {:>4} {:>11} {:>11} {:>9} {:>9}\n", "figure", "unit", "measured", "true", "error", "1 sigma");
+    let mut t = format!(
+        "  {:<8} {:>4} {:>11} {:>11} {:>9} {:>9}\n",
+        "figure", "unit", "measured", "true", "error", "1 sigma"
+    );
     for r in rows {
         let digits = if r.unit == "deg" { 3 } else { 1 };
         t.push_str(&format!(
@@ -331,16 +416,27 @@ mod tests {
 
     #[test]
     fn table_shows_signed_errors() {
-        let truth = BedFigures { length_mm: 2009.5, omega_deg: 1.0, ..Default::default() };
+        let truth = BedFigures {
+            length_mm: 2009.5,
+            omega_deg: 1.0,
+            ..Default::default()
+        };
         let m = Measurement {
-            figures: BedFigures { length_mm: 2007.0, omega_deg: 1.02, ..Default::default() },
+            figures: BedFigures {
+                length_mm: 2007.0,
+                omega_deg: 1.02,
+                ..Default::default()
+            },
             repark: false,
             sigma: BedFigures::default(),
             source: String::new(),
             quality: serde_json::Value::Null,
         };
         let t = format_table(&table_rows(&m, &truth));
-        assert!(t.lines().nth(1).unwrap().contains("2007.0") && t.contains("-2.5"), "{t}");
+        assert!(
+            t.lines().nth(1).unwrap().contains("2007.0") && t.contains("-2.5"),
+            "{t}"
+        );
         assert!(t.lines().last().unwrap().contains("+0.020"), "{t}");
     }
 }
