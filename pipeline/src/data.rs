@@ -13,6 +13,7 @@ use crate::cloud::PointCloud;
 use crate::error::StageError;
 use crate::geom::PlaneSet;
 use crate::measurement::Measurement;
+use crate::scans::ScanTable;
 
 /// The kinds of value an edge can carry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, PartialOrd, Ord)]
@@ -62,11 +63,17 @@ pub struct Ports {
 
 impl Ports {
     pub fn source(outputs: &[PortType]) -> Self {
-        Ports { inputs: vec![], outputs: outputs.to_vec() }
+        Ports {
+            inputs: vec![],
+            outputs: outputs.to_vec(),
+        }
     }
     pub fn new(inputs: &[(PortType, Need)], outputs: &[PortType]) -> Self {
         Ports {
-            inputs: inputs.iter().map(|&(ty, need)| InputPort { ty, need }).collect(),
+            inputs: inputs
+                .iter()
+                .map(|&(ty, need)| InputPort { ty, need })
+                .collect(),
             outputs: outputs.to_vec(),
         }
     }
@@ -82,11 +89,17 @@ pub struct Output {
     pub measurement: Option<Arc<Measurement>>,
     /// A small JSON summary for `report.json` (counts, statistics, the measurement...).
     pub summary: serde_json::Value,
+    /// Per-telegram facts from a scanner decoder, indexed by the cloud's `scan_index`
+    /// (not a port type: it travels with the cloud it describes).
+    pub scans: Option<Arc<ScanTable>>,
 }
 
 impl Output {
     pub fn cloud(cloud: PointCloud) -> Self {
-        Output { cloud: Some(Arc::new(cloud)), ..Default::default() }
+        Output {
+            cloud: Some(Arc::new(cloud)),
+            ..Default::default()
+        }
     }
     pub fn with_summary(mut self, summary: serde_json::Value) -> Self {
         self.summary = summary;
@@ -125,17 +138,23 @@ impl Input {
 
     /// An input made of one bundle (handy in tests).
     pub fn single(output: Output) -> Self {
-        Input { items: vec![("input".into(), Arc::new(output))] }
+        Input {
+            items: vec![("input".into(), Arc::new(output))],
+        }
     }
 
-    fn one<T>(&self, what: &str, get: impl Fn(&Output) -> Option<&Arc<T>>) -> Result<&Arc<T>, StageError> {
+    fn one<T>(
+        &self,
+        what: &str,
+        get: impl Fn(&Output) -> Option<&Arc<T>>,
+    ) -> Result<&Arc<T>, StageError> {
         let mut found = self.items.iter().filter_map(|(_, o)| get(o));
         match (found.next(), found.next()) {
             (Some(v), None) => Ok(v),
             (None, _) => Err(StageError::input(format!("no input provides a {what}"))),
-            (Some(_), Some(_)) => {
-                Err(StageError::input(format!("more than one input provides a {what}")))
-            }
+            (Some(_), Some(_)) => Err(StageError::input(format!(
+                "more than one input provides a {what}"
+            ))),
         }
     }
 
@@ -145,13 +164,22 @@ impl Input {
     }
     /// Every cloud, with the id of the stage that made it.
     pub fn clouds(&self) -> impl Iterator<Item = (&str, &Arc<PointCloud>)> {
-        self.items.iter().filter_map(|(id, o)| o.cloud.as_ref().map(|c| (id.as_str(), c)))
+        self.items
+            .iter()
+            .filter_map(|(id, o)| o.cloud.as_ref().map(|c| (id.as_str(), c)))
     }
     pub fn planes(&self) -> Result<&Arc<PlaneSet>, StageError> {
         self.one("plane set", |o| o.planes.as_ref())
     }
     pub fn planes_opt(&self) -> Option<&Arc<PlaneSet>> {
         self.items.iter().find_map(|(_, o)| o.planes.as_ref())
+    }
+    /// The scan table of the input that provides the cloud, if it has one.
+    pub fn scans_opt(&self) -> Option<&Arc<ScanTable>> {
+        self.items
+            .iter()
+            .find(|(_, o)| o.cloud.is_some())
+            .and_then(|(_, o)| o.scans.as_ref())
     }
     pub fn calibration(&self) -> Result<&Arc<Calibration>, StageError> {
         self.one("calibration", |o| o.calibration.as_ref())
@@ -163,6 +191,8 @@ impl Input {
         self.one("measurement", |o| o.measurement.as_ref())
     }
     pub fn measurements(&self) -> impl Iterator<Item = (&str, &Arc<Measurement>)> {
-        self.items.iter().filter_map(|(id, o)| o.measurement.as_ref().map(|m| (id.as_str(), m)))
+        self.items
+            .iter()
+            .filter_map(|(id, o)| o.measurement.as_ref().map(|m| (id.as_str(), m)))
     }
 }

@@ -10,11 +10,14 @@ pub mod error;
 pub mod geom;
 pub mod labels;
 pub mod measurement;
+pub mod plugin_host;
 pub mod registry;
+pub mod scans;
 pub mod stage;
 
 pub use cloud::{Frame, PointCloud};
 pub use data::{Input, InputPort, Need, Output, PortType, Ports};
 pub use error::StageError;
 pub use registry::Registry;
+pub use scans::{ScanInfo, ScanTable};
 pub use stage::{BuildContext, RunContext, Stage};
