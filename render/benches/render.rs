@@ -15,8 +15,12 @@ fn views(c: &mut Criterion) {
     let opts = RenderOptions::default();
     let mut group = c.benchmark_group(format!("render {} points", cloud.len()));
     group.sample_size(20);
-    group.bench_function("bed_top_view", |b| b.iter(|| bed_top_view(&cloud, &m, &opts).unwrap()));
-    group.bench_function("bed_side_view", |b| b.iter(|| bed_side_view(&cloud, &m, &opts).unwrap()));
+    group.bench_function("bed_top_view", |b| {
+        b.iter(|| bed_top_view(&cloud, &m, &opts).unwrap())
+    });
+    group.bench_function("bed_side_view", |b| {
+        b.iter(|| bed_side_view(&cloud, &m, &opts).unwrap())
+    });
     group.finish();
 }
 

@@ -22,6 +22,7 @@ use bedscan_pipeline::labels;
 use bedscan_pipeline::measurement::Measurement;
 use bedscan_pipeline::{Frame, PointCloud, StageError};
 use nalgebra::{Matrix4, Vector3};
+use rayon::prelude::*;
 
 use svg::{nice_length, Anchor, Canvas, Panel, Px};
 
@@ -142,31 +143,40 @@ fn draw_points<F>(
     opts: &RenderOptions,
     project: F,
 ) where
-    F: Fn(Vector3<f64>) -> Option<(f64, f64)>,
+    F: Fn(Vector3<f64>) -> Option<(f64, f64)> + Sync,
 {
     let cell = opts.cell_px.max(0.5);
     let cols = (panel.width / cell).ceil() as usize + 1;
     let rows = (panel.height / cell).ceil() as usize + 1;
     let n_classes = classified.classes.len();
+    // Project in parallel; keep the first point of each cell and class in index order, so
+    // the picture does not depend on the thread count.
+    let projected: Vec<Option<(usize, Px)>> = (0..cloud.len())
+        .into_par_iter()
+        .map(|i| {
+            let p = cloud.point(i);
+            if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
+                return None;
+            }
+            let (u, v) = project(p)?;
+            let px = panel.px(u, v);
+            if !panel.contains(px) {
+                return None;
+            }
+            let col = ((px.0 - panel.left) / cell) as usize;
+            let row = ((px.1 - panel.top) / cell) as usize;
+            Some((
+                (row * cols + col) * n_classes + classified.of_point[i] as usize,
+                px,
+            ))
+        })
+        .collect();
     let mut taken = vec![false; cols * rows * n_classes];
     let mut dots: Vec<Vec<Px>> = vec![Vec::new(); n_classes];
-    for i in 0..cloud.len() {
-        let p = cloud.point(i);
-        if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
-            continue;
-        }
-        let Some((u, v)) = project(p) else { continue };
-        let px = panel.px(u, v);
-        if !panel.contains(px) {
-            continue;
-        }
-        let class = classified.of_point[i] as usize;
-        let col = ((px.0 - panel.left) / cell) as usize;
-        let row = ((px.1 - panel.top) / cell) as usize;
-        let key = (row * cols + col) * n_classes + class;
+    for (key, px) in projected.into_iter().flatten() {
         if !taken[key] {
             taken[key] = true;
-            dots[class].push(px);
+            dots[key % n_classes].push(px);
         }
     }
     for (class, points) in classified.classes.iter().zip(&dots) {
@@ -483,8 +493,8 @@ fn axis_glyph(canvas: &mut Canvas, panel: &Panel, names: (&str, &str)) {
 }
 
 /// The `q`-quantile of `values` (sampled to at most 100k values; NaNs ignored).
-fn quantile(values: impl Iterator<Item = f64>, q: f64) -> Option<f64> {
-    let mut v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+fn quantile(mut v: Vec<f64>, q: f64) -> Option<f64> {
+    v.retain(|x| x.is_finite());
     if v.is_empty() {
         return None;
     }
@@ -526,22 +536,25 @@ pub fn bed_side_view(
     let across = |p: Vector3<f64>| -(p - centre).dot(&left);
     let in_side_band = |p: Vector3<f64>| (p - centre).dot(&left).abs() <= half_wid + band;
     let in_rear_band = |p: Vector3<f64>| along(p).abs() <= half_len + band;
-    let top_of =
-        |inside: &dyn Fn(Vector3<f64>) -> bool, span: f64, coord: &dyn Fn(Vector3<f64>) -> f64| {
-            quantile(
-                (0..cloud.len())
-                    .map(|i| cloud.point(i))
-                    .filter(|p| inside(*p) && coord(*p).abs() <= span)
-                    .map(|p| p.z),
-                0.995,
-            )
-        };
+    // The top of what each view shows (99.5 % quantile of z: a dust grain does not
+    // stretch the picture).
+    let top_of = |view: &(dyn Fn(Vector3<f64>) -> bool + Sync)| {
+        let z: Vec<f64> = (0..cloud.len())
+            .into_par_iter()
+            .map(|i| cloud.point(i))
+            .filter(|p| view(*p))
+            .map(|p| p.z)
+            .collect();
+        quantile(z, 0.995)
+    };
+    let side_span = half_len + opts.margin_m;
+    let rear_span = half_wid + opts.margin_m;
     let v_lo = floor_z.min(0.0) - 0.3;
-    let v_hi_side = top_of(&in_side_band, half_len + opts.margin_m, &along)
+    let v_hi_side = top_of(&|p| in_side_band(p) && along(p).abs() <= side_span)
         .unwrap_or(floor_z + height)
         .max(floor_z + height)
         + 0.3;
-    let v_hi_rear = top_of(&in_rear_band, half_wid + opts.margin_m, &across)
+    let v_hi_rear = top_of(&|p| in_rear_band(p) && across(p).abs() <= rear_span)
         .unwrap_or(floor_z + height)
         .max(floor_z + height)
         + 0.3;
@@ -843,10 +856,12 @@ pub fn calibration_view(
     // the origin and the sensor, plus a margin.
     let on_plane = |i: usize| cloud_w.plane_id.as_ref().is_none_or(|ids| ids[i] > 0);
     let range = |axis: usize| {
-        let vals = || {
+        let vals = || -> Vec<f64> {
             (0..cloud_w.len())
+                .into_par_iter()
                 .filter(|&i| on_plane(i))
                 .map(|i| cloud_w.point(i)[axis])
+                .collect()
         };
         let lo = quantile(vals(), 0.02)
             .unwrap_or(0.0)
@@ -907,7 +922,7 @@ pub fn calibration_view(
         r#"font-weight="bold""#,
     );
 
-    type Proj<'a> = &'a dyn Fn(Vector3<f64>) -> (f64, f64);
+    type Proj<'a> = &'a (dyn Fn(Vector3<f64>) -> (f64, f64) + Sync);
     let views: [(&Panel, &str, Proj, (&str, &str)); 4] = [
         (&top, "top (looking down -z)", &|p| (p.x, p.y), ("x", "y")),
         (

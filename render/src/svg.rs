@@ -172,13 +172,28 @@ impl Canvas {
         }
         let mut d = String::with_capacity(points.len() * 14);
         for p in points {
-            let _ = write!(d, "M{:.1} {:.1}h0", p.0, p.1);
+            d.push('M');
+            push_tenths(&mut d, p.0);
+            d.push(' ');
+            push_tenths(&mut d, p.1);
+            d.push_str("h0");
         }
         let _ = writeln!(
             self.body,
             r#"<path d="{d}" stroke="{colour}" stroke-width="{diameter}" stroke-linecap="round" fill="none"/>"#
         );
     }
+}
+
+/// Writes `v` with one decimal through integer formatting (float formatting dominates the
+/// cost of a picture with 10^5 dots otherwise).
+fn push_tenths(out: &mut String, v: f64) {
+    let tenths = (v * 10.0).round() as i64;
+    if tenths < 0 {
+        out.push('-');
+    }
+    let t = tenths.unsigned_abs();
+    let _ = write!(out, "{}.{}", t / 10, t % 10);
 }
 
 /// A rectangle of the canvas showing metres (u right, v up) at one scale.
@@ -304,6 +319,15 @@ mod tests {
         assert_eq!(nice_length(3.7), 2.0);
         assert_eq!(nice_length(7.0), 5.0);
         assert_eq!(nice_length(12.0), 10.0);
+    }
+
+    #[test]
+    fn tenths_match_float_formatting() {
+        for v in [0.0, 0.04, 0.05, 1.25, 12.349, 999.96, -3.14] {
+            let mut s = String::new();
+            push_tenths(&mut s, v);
+            assert_eq!(s, format!("{:.1}", (v * 10.0f64).round() / 10.0), "{v}");
+        }
     }
 
     #[test]
