@@ -323,7 +323,7 @@ mod tests {
 
     #[test]
     fn tenths_match_float_formatting() {
-        for v in [0.0, 0.04, 0.05, 1.25, 12.349, 999.96, -3.14] {
+        for v in [0.0, 0.04, 0.05, 1.25, 12.349, 999.96, -3.26] {
             let mut s = String::new();
             push_tenths(&mut s, v);
             assert_eq!(s, format!("{:.1}", (v * 10.0f64).round() / 10.0), "{v}");

@@ -33,7 +33,7 @@ pub struct Args {
     #[arg(long, default_value = "pipelines/scenes/bay-calibration.yaml")]
     pub calibration_scene: PathBuf,
     /// Scene of the truck sweep.
-    #[arg(long, default_value = "pipelines/scenes/bay-light.yaml")]
+    #[arg(long, default_value = "pipelines/scenes/bay-light-truck.yaml")]
     pub truck_scene: PathBuf,
     /// The calibration pipeline.
     #[arg(long, default_value = "pipelines/calibrate.yaml")]
