@@ -248,8 +248,13 @@ impl Truck {
         let f = |field: &str| format!("{at}.{field}");
         match (self.centre_m, self.corner_a_m) {
             (Some(p), None) | (None, Some(p)) => {
-                finite_in(&f("position[0]"), p[0], -1e3, 1e3)?;
-                finite_in(&f("position[1]"), p[1], -1e3, 1e3)?;
+                let name = if self.centre_m.is_some() {
+                    "centre_m"
+                } else {
+                    "corner_a_m"
+                };
+                finite_in(&f(&format!("{name}[0]")), p[0], -1e3, 1e3)?;
+                finite_in(&f(&format!("{name}[1]")), p[1], -1e3, 1e3)?;
             }
             _ => {
                 return Err(SimError::invalid(
