@@ -4,9 +4,11 @@
 
 use bedscan_pipeline::Registry;
 
+pub mod calibrate_321;
+
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
-    let _ = registry;
+    registry.register::<calibrate_321::Calibrate321>();
 }
 
 /// A registry with every built-in stage.

@@ -1,0 +1,37 @@
+name: calibrate
+description: >
+  Three-plane "321" calibration (issue 6): decode a calibration sweep of the ground and two
+  hung boards, deskew it into frame R (WITHOUT any range-offset correction: the offset is
+  estimated here), drop outliers, find the planes, and write the calibration file that every
+  truck pipeline's transform stage reads (world_from_rotation, range_offset_m, diagnostics).
+params:
+  capture: data/calibration.cola   # the calibration sweep (capture file)
+  encoder: ""                      # encoder log CSV; empty when alpha comes from the telegrams
+  calibration: out/calibration.yaml
+stages:
+  decode:
+    type: decode_sick
+    file: ${capture}
+  deskew:
+    type: deskew
+    inputs: [decode]
+    encoder_log: ${encoder}
+  # Optional: a bay with other large flat surfaces (walls, a parked truck) needs a crop to the
+  # ground patch and the two boards; a truck-bay file adds it with `extends:` and points `sor`
+  # at it:
+  #   crop: { type: crop, inputs: [deskew], ... }
+  #   sor: { inputs: [crop] }
+  sor:
+    type: sor
+    inputs: [deskew]
+  planes:
+    type: ransac_planes
+    inputs: [sor]
+  calibrate:
+    type: calibrate_321
+    inputs: [planes]
+    output: ${calibration}
+    # Hints are optional: without them the ground is the plane normal to the rotation axis and
+    # the right-hand rule orders the two boards. Give both to pin the boards explicitly:
+    #   board_x_hint: [1, 0, 0]
+    #   board_y_hint: [0, 1, 0]

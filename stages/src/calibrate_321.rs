@@ -1,0 +1,965 @@
+//! `calibrate_321`: the paper's three-plane "321" calibration (sections 3.2-3.3), done with
+//! every point. From a calibration sweep in frame R whose points carry `plane_id` (from
+//! `ransac_planes`) it identifies plane 1 (the ground), plane 2 (the board over W's x axis) and
+//! plane 3 (the board over W's y axis), refits the three planes jointly with the scanner's
+//! constant range offset b from all their points, builds W by the rules of frames.md and
+//! writes the calibration file with its uncertainty.
+//!
+//! **Identification rules** (documented in the options):
+//! 1. Plane ids with fewer than `min_points` points are ignored.
+//! 2. Plane 1 is the plane whose normal lies within `hint_tolerance_deg` of `ground_hint`
+//!    (default: the rotation axis, which is vertical on the platform). Several candidates: the
+//!    one with the most points wins if it has `dominance` times the points of the next,
+//!    otherwise the ground is ambiguous (an error).
+//! 3. With `board_x_hint`/`board_y_hint`, each board is the plane (not the ground) within
+//!    `hint_tolerance_deg` of its hint, by the same dominance rule; a swapped pair of hints is
+//!    caught by the handedness check ("boards given the wrong way round").
+//! 4. Without board hints, the boards are the two largest planes hanging within
+//!    `board_tilt_max_deg` of vertical to the ground (a third such plane with half the points
+//!    of the second is ambiguous); which is plane 2 follows from the right-hand rule: exactly one
+//!    order makes y = z x x point to the sensor's side of plane 2.
+//!
+//! The sensor's side of a plane is taken at the origin of R (the beam origins lie on a circle
+//! of radius r ~ 17 mm around it, far closer than any calibration plane).
+//!
+//! The range offset follows `bedscan_pipeline::calibration`: measured = true + b, so the
+//! deskew stage subtracts b. The calibration sweep itself must be deskewed WITHOUT a range
+//! offset correction, or b is estimated on top of the old one.
+//!
+//! Alternatively the options give the plane equations or the point pairs directly, which
+//! reproduces the paper's section 4.1 (`pipelines/paper-table2.yaml`).
+
+mod frame;
+mod joint;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use bedscan_pipeline::calibration::{to_rows, Calibration};
+use bedscan_pipeline::geom::fit_plane_indices;
+use bedscan_pipeline::{
+    BuildContext, Frame, Input, Need, Output, PointCloud, PortType, Ports, RunContext, Stage,
+    StageError,
+};
+use nalgebra::{DMatrix, Matrix3, Matrix4, Vector3};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use frame::{
+    affine_from_pairs, nearest_rotation, paper_angles, plane_angle_deg, pose, Frame321, FrameError,
+    Plane, ROLE_NAMES,
+};
+use joint::{Beams, Moments, PlaneAt};
+
+/// Plane equations `a x + b y + c z + d = 0` in R (metres; the normal need not be unit).
+#[derive(Clone, Debug, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GivenPlanes {
+    /// Plane 1, the ground: [a, b, c, d].
+    pub ground: [f64; 4],
+    /// Plane 2, the board over W's x axis: [a, b, c, d].
+    pub board_x: [f64; 4],
+    /// Plane 3, the board over W's y axis: [a, b, c, d].
+    pub board_y: [f64; 4],
+}
+
+/// One point known in both frames (the paper's Table 2 rows).
+#[derive(Clone, Debug, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PointPair {
+    /// Optional name shown in the diagnostics (o2, E, F, G).
+    #[serde(default)]
+    pub name: String,
+    /// The point in W, metres.
+    pub world_m: [f64; 3],
+    /// The same point in R, metres.
+    pub rotation_m: [f64; 3],
+}
+
+#[derive(Clone, Debug, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Calibrate321Config {
+    /// Where to write the calibration file (YAML, written atomically). Empty: not written; the
+    /// calibration still goes out on the calibration port.
+    #[serde(default)]
+    pub output: String,
+    /// Approximate normal of plane 1 (the ground) in R; its sign does not matter. Default: the
+    /// rotation axis z of R.
+    #[serde(default = "default_ground_hint")]
+    pub ground_hint: [f64; 3],
+    /// Approximate normal in R of plane 2, the board over W's x axis (sign free). Give both board
+    /// hints or neither; without them the right-hand rule orders the two boards.
+    #[serde(default)]
+    pub board_x_hint: Option<[f64; 3]>,
+    /// Approximate normal in R of plane 3, the board over W's y axis (sign free).
+    #[serde(default)]
+    pub board_y_hint: Option<[f64; 3]>,
+    /// How far (deg) a plane's normal may be from a hint and still match it.
+    #[serde(default = "default_hint_tolerance")]
+    pub hint_tolerance_deg: f64,
+    /// Without board hints: a plane is a board when it hangs within this many degrees of
+    /// vertical to the ground.
+    #[serde(default = "default_board_tilt")]
+    pub board_tilt_max_deg: f64,
+    /// Two calibration planes closer to parallel than this (deg) are refused: their
+    /// intersection would be wild.
+    #[serde(default = "default_min_angle")]
+    pub min_plane_angle_deg: f64,
+    /// Planes with fewer points are ignored when identifying, and a calibration plane left
+    /// with fewer after trimming is an error.
+    #[serde(default = "default_min_points")]
+    pub min_points: usize,
+    /// A candidate plane wins over the others only with this many times their points;
+    /// otherwise the choice is ambiguous (an error).
+    #[serde(default = "default_dominance")]
+    pub dominance: f64,
+    /// Estimate the scanner's constant range offset jointly with the planes.
+    #[serde(default = "default_true")]
+    pub estimate_range_offset: bool,
+    /// The range offset is searched in [-this, +this] metres.
+    #[serde(default = "default_max_offset")]
+    pub max_range_offset_m: f64,
+    /// A point is trimmed when its residual exceeds this many robust sigmas (1.4826 MAD) of its
+    /// plane, or it lies that close to another calibration plane (where the planes meet, a
+    /// point's plane is ambiguous).
+    #[serde(default = "default_trim")]
+    pub trim_sigma: f64,
+    /// Points whose beam meets their plane more obliquely than this (deg from the normal) are
+    /// left out of the fit: their footprint is long and their range leverages the plane.
+    #[serde(default = "default_max_incidence")]
+    pub max_incidence_deg: f64,
+    /// Most refit-and-trim rounds (stops early when the trimmed sets no longer change).
+    #[serde(default = "default_iterations")]
+    pub max_iterations: usize,
+    /// Distances (metres) of the special points E, F, G from o2 along W's x, y, z, reported in
+    /// both frames like the paper's Table 2.
+    #[serde(default = "default_special")]
+    pub special_points_m: [f64; 3],
+    /// Plane equations given directly instead of an input cloud (no range offset, no sigma).
+    #[serde(default)]
+    pub planes: Option<GivenPlanes>,
+    /// Point pairs given directly (at least 4, W points not coplanar): the paper's linear solve
+    /// of its equation (3), then the nearest rotation.
+    #[serde(default)]
+    pub point_pairs: Option<Vec<PointPair>>,
+}
+
+fn default_ground_hint() -> [f64; 3] {
+    [0.0, 0.0, 1.0]
+}
+fn default_hint_tolerance() -> f64 {
+    25.0
+}
+fn default_board_tilt() -> f64 {
+    30.0
+}
+fn default_min_angle() -> f64 {
+    30.0
+}
+fn default_min_points() -> usize {
+    200
+}
+fn default_dominance() -> f64 {
+    2.0
+}
+fn default_true() -> bool {
+    true
+}
+fn default_max_offset() -> f64 {
+    0.1
+}
+fn default_trim() -> f64 {
+    3.5
+}
+fn default_max_incidence() -> f64 {
+    80.0
+}
+fn default_iterations() -> usize {
+    8
+}
+fn default_special() -> [f64; 3] {
+    [1.0, 1.0, 1.0]
+}
+
+/// Residual floor (metres) for trimming, so noiseless data is not trimmed to nothing.
+const TRIM_FLOOR_M: f64 = 1e-4;
+
+pub struct Calibrate321 {
+    config: Calibrate321Config,
+    ground_hint: Vector3<f64>,
+    board_hints: Option<[Vector3<f64>; 2]>,
+    givens: Option<Source>,
+}
+
+/// Where the calibration comes from when no cloud is used.
+enum Source {
+    Planes([Plane; 3]),
+    Pairs(Vec<PointPair>),
+}
+
+fn unit_hint(name: &str, v: [f64; 3]) -> Result<Vector3<f64>, StageError> {
+    let v = Vector3::from(v);
+    let len = v.norm();
+    if !(len > 1e-9) || !len.is_finite() {
+        return Err(StageError::param(
+            name,
+            "must be a non-zero direction [x, y, z]",
+        ));
+    }
+    Ok(v / len)
+}
+
+impl Stage for Calibrate321 {
+    type Config = Calibrate321Config;
+    const TYPE: &'static str = "calibrate_321";
+    const SUMMARY: &'static str =
+        "Three-plane 321 calibration: ground + two boards (+ range offset) -> world_from_rotation";
+
+    fn new(config: Self::Config, _ctx: &BuildContext) -> Result<Self, StageError> {
+        let ground_hint = unit_hint("ground_hint", config.ground_hint)?;
+        let board_hints = match (config.board_x_hint, config.board_y_hint) {
+            (Some(x), Some(y)) => {
+                Some([unit_hint("board_x_hint", x)?, unit_hint("board_y_hint", y)?])
+            }
+            (None, None) => None,
+            (Some(_), None) => {
+                return Err(StageError::param(
+                    "board_y_hint",
+                    "give both board hints or neither (board_x_hint is set)",
+                ))
+            }
+            (None, Some(_)) => {
+                return Err(StageError::param(
+                    "board_x_hint",
+                    "give both board hints or neither (board_y_hint is set)",
+                ))
+            }
+        };
+        let checks = [
+            ("hint_tolerance_deg", config.hint_tolerance_deg, 0.0, 90.0),
+            ("board_tilt_max_deg", config.board_tilt_max_deg, 0.0, 90.0),
+            ("min_plane_angle_deg", config.min_plane_angle_deg, 0.0, 90.0),
+            ("max_range_offset_m", config.max_range_offset_m, 0.0, 1.0),
+            ("trim_sigma", config.trim_sigma, 1.0, 100.0),
+            ("dominance", config.dominance, 1.0, 1e9),
+            ("max_incidence_deg", config.max_incidence_deg, 0.0, 89.0),
+        ];
+        for (name, v, lo, hi) in checks {
+            if !(v > lo && v <= hi) {
+                return Err(StageError::param(
+                    name,
+                    format!("{v} is outside ({lo}, {hi}]"),
+                ));
+            }
+        }
+        if config.min_points < 10 {
+            return Err(StageError::param(
+                "min_points",
+                "at least 10 points are needed to fit and trim a plane",
+            ));
+        }
+        if config.max_iterations == 0 {
+            return Err(StageError::param("max_iterations", "must be at least 1"));
+        }
+        if config
+            .special_points_m
+            .iter()
+            .any(|d| !(d.is_finite() && *d > 0.0))
+        {
+            return Err(StageError::param(
+                "special_points_m",
+                "distances must be positive",
+            ));
+        }
+        let givens = match (&config.planes, &config.point_pairs) {
+            (Some(_), Some(_)) => {
+                return Err(StageError::param(
+                    "point_pairs",
+                    "give either `planes` or `point_pairs`, not both",
+                ))
+            }
+            (Some(p), None) => {
+                let mut planes = [Plane {
+                    normal: Vector3::z(),
+                    offset: 0.0,
+                }; 3];
+                for (k, (name, eq)) in [
+                    ("planes.ground", p.ground),
+                    ("planes.board_x", p.board_x),
+                    ("planes.board_y", p.board_y),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    planes[k] = Plane::from_equation(eq).ok_or_else(|| {
+                        StageError::param(
+                            name,
+                            "not a plane equation [a, b, c, d] with a non-zero normal",
+                        )
+                    })?;
+                }
+                Some(Source::Planes(planes))
+            }
+            (None, Some(pairs)) => {
+                if pairs.len() < 4 {
+                    return Err(StageError::param(
+                        "point_pairs",
+                        format!(
+                            "{} pairs given; the solve needs at least 4 (o2, E, F, G)",
+                            pairs.len()
+                        ),
+                    ));
+                }
+                if pairs
+                    .iter()
+                    .flat_map(|p| p.world_m.iter().chain(&p.rotation_m))
+                    .any(|v| !v.is_finite())
+                {
+                    return Err(StageError::param(
+                        "point_pairs",
+                        "coordinates must be finite",
+                    ));
+                }
+                Some(Source::Pairs(pairs.clone()))
+            }
+            (None, None) => None,
+        };
+        Ok(Calibrate321 {
+            config,
+            ground_hint,
+            board_hints,
+            givens,
+        })
+    }
+
+    fn ports(&self) -> Ports {
+        match self.givens {
+            Some(_) => Ports::source(&[PortType::Calibration]),
+            None => Ports::new(&[(PortType::Cloud, Need::One)], &[PortType::Calibration]),
+        }
+    }
+
+    fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
+        let cal = match &self.givens {
+            Some(Source::Planes(planes)) => self.from_planes(planes)?,
+            Some(Source::Pairs(pairs)) => self.from_pairs(pairs)?,
+            None => self.from_cloud(input.cloud()?)?,
+        };
+        cal.check().map_err(|m| {
+            StageError::failed(format!("the calibration is not a rigid motion: {m}"))
+        })?;
+        if !self.config.output.is_empty() {
+            cal.save(&PathBuf::from(&self.config.output))?;
+        }
+        let summary = summary_of(&cal, &self.config.output);
+        Ok(Output {
+            calibration: Some(Arc::new(cal)),
+            summary,
+            ..Default::default()
+        })
+    }
+}
+
+/// One plane_id group of the input and its plain TLS fit.
+struct Candidate {
+    plane_id: u16,
+    indices: Vec<u32>,
+    normal: Vector3<f64>,
+    offset: f64,
+}
+
+impl Candidate {
+    fn describe(&self) -> String {
+        format!(
+            "#{} ({} points, normal ({:.3}, {:.3}, {:.3}))",
+            self.plane_id,
+            self.indices.len(),
+            self.normal.x,
+            self.normal.y,
+            self.normal.z
+        )
+    }
+}
+
+fn list(cands: &[&Candidate]) -> String {
+    if cands.is_empty() {
+        return "none".into();
+    }
+    cands
+        .iter()
+        .map(|c| c.describe())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The largest candidate if it dominates the rest, else an ambiguity message.
+fn dominant<'a>(
+    mut cands: Vec<&'a Candidate>,
+    dominance: f64,
+) -> Result<&'a Candidate, Vec<&'a Candidate>> {
+    cands.sort_by_key(|c| std::cmp::Reverse(c.indices.len()));
+    match cands.as_slice() {
+        [one] => Ok(one),
+        [first, second, ..]
+            if first.indices.len() as f64 >= dominance * second.indices.len() as f64 =>
+        {
+            Ok(first)
+        }
+        _ => Err(cands),
+    }
+}
+
+impl Calibrate321 {
+    /// Rules 2-4 of the module docs. Returns [ground, board_x, board_y] and whether the board
+    /// order is still free (no hints: the right-hand rule decides).
+    fn identify<'a>(
+        &self,
+        cands: &'a [Candidate],
+    ) -> Result<([&'a Candidate; 3], bool), StageError> {
+        let cfg = &self.config;
+        let all: Vec<&Candidate> = cands.iter().collect();
+        let near = |hint: &Vector3<f64>, c: &Candidate| {
+            plane_angle_deg(hint, &c.normal) <= cfg.hint_tolerance_deg
+        };
+        let ground_cands: Vec<&Candidate> = cands
+            .iter()
+            .filter(|c| near(&self.ground_hint, c))
+            .collect();
+        if ground_cands.is_empty() {
+            return Err(StageError::failed(format!(
+                "{} missing: no plane with at least {} points has its normal within {} deg of ground_hint {}; planes found: {}",
+                ROLE_NAMES[0],
+                cfg.min_points,
+                cfg.hint_tolerance_deg,
+                fmt_vec(&self.ground_hint),
+                list(&all)
+            )));
+        }
+        let ground = dominant(ground_cands, cfg.dominance).map_err(|c| {
+            StageError::failed(format!(
+                "{} ambiguous: {} all lie within {} deg of ground_hint and none has {} times the points of the others; crop the cloud or tighten the hint",
+                ROLE_NAMES[0],
+                list(&c),
+                cfg.hint_tolerance_deg,
+                cfg.dominance
+            ))
+        })?;
+        let others: Vec<&Candidate> = cands
+            .iter()
+            .filter(|c| c.plane_id != ground.plane_id)
+            .collect();
+        match &self.board_hints {
+            Some(hints) => {
+                let mut picked = [ground, ground];
+                for (slot, hint) in hints.iter().enumerate() {
+                    let role = ROLE_NAMES[slot + 1];
+                    let hint_name = ["board_x_hint", "board_y_hint"][slot];
+                    let matching: Vec<&Candidate> =
+                        others.iter().copied().filter(|c| near(hint, c)).collect();
+                    if matching.is_empty() {
+                        return Err(StageError::failed(format!(
+                            "{role} missing: no plane (other than the ground) has its normal within {} deg of {hint_name} {}; planes found: {}",
+                            cfg.hint_tolerance_deg,
+                            fmt_vec(hint),
+                            list(&others)
+                        )));
+                    }
+                    picked[slot] = dominant(matching, cfg.dominance).map_err(|c| {
+                        StageError::failed(format!(
+                            "{role} ambiguous: {} all match {hint_name} within {} deg and none has {} times the points of the others",
+                            list(&c),
+                            cfg.hint_tolerance_deg,
+                            cfg.dominance
+                        ))
+                    })?;
+                }
+                if picked[0].plane_id == picked[1].plane_id {
+                    return Err(StageError::failed(format!(
+                        "board_x_hint and board_y_hint both select plane {}: the hints are too close together (or a board is missing)",
+                        picked[0].describe()
+                    )));
+                }
+                Ok(([ground, picked[0], picked[1]], false))
+            }
+            None => {
+                let mut boards: Vec<&Candidate> = others
+                    .iter()
+                    .copied()
+                    .filter(|c| {
+                        plane_angle_deg(&ground.normal, &c.normal) >= 90.0 - cfg.board_tilt_max_deg
+                    })
+                    .collect();
+                boards.sort_by_key(|c| std::cmp::Reverse(c.indices.len()));
+                if boards.len() < 2 {
+                    return Err(StageError::failed(format!(
+                        "a board is missing: need two boards (plane 2 over x, plane 3 over y) hanging within {} deg of vertical to the ground {}, found {}; other planes: {}",
+                        cfg.board_tilt_max_deg,
+                        ground.describe(),
+                        list(&boards),
+                        list(&others.iter().copied().filter(|c| !boards.iter().any(|b| b.plane_id == c.plane_id)).collect::<Vec<_>>())
+                    )));
+                }
+                if boards.len() > 2
+                    && boards[2].indices.len() as f64 * cfg.dominance
+                        >= boards[1].indices.len() as f64
+                {
+                    return Err(StageError::failed(format!(
+                        "boards ambiguous: {} all hang like boards and the third largest has more than 1/{} of the second's points; give board_x_hint and board_y_hint or crop the cloud",
+                        list(&boards),
+                        cfg.dominance
+                    )));
+                }
+                Ok(([ground, boards[0], boards[1]], true))
+            }
+        }
+    }
+
+    fn from_cloud(&self, cloud: &PointCloud) -> Result<Calibration, StageError> {
+        let cfg = &self.config;
+        if !matches!(cloud.frame, Frame::Rotation | Frame::Unknown) {
+            return Err(StageError::input(format!(
+                "the cloud is in frame {}; calibrate_321 needs frame R (the deskew output)",
+                cloud.frame.letter()
+            )));
+        }
+        let plane_id = cloud.plane_id.as_ref().ok_or_else(|| {
+            StageError::input(
+                "the cloud has no plane_id column: run ransac_planes before calibrate_321",
+            )
+        })?;
+        // The fit works in range units along each beam, so it needs every beam's direction.
+        let directions = match (&cloud.alpha_deg, &cloud.beam_angle_deg) {
+            (Some(a), Some(t)) => Some((a.as_ref(), t.as_ref())),
+            _ => {
+                return Err(StageError::input(
+                    "the cloud has no alpha_deg/beam_angle_deg columns, which the beam-wise fit and the range offset need (feed the deskew output)",
+                ))
+            }
+        };
+        let beams = Beams {
+            x: &cloud.x,
+            y: &cloud.y,
+            z: &cloud.z,
+            directions,
+        };
+
+        let max_id = plane_id.iter().copied().max().unwrap_or(0) as usize;
+        let mut groups: Vec<Vec<u32>> = vec![vec![]; max_id];
+        for (i, &id) in plane_id.iter().enumerate() {
+            if id > 0 {
+                groups[id as usize - 1].push(i as u32);
+            }
+        }
+        let cands: Vec<Candidate> = groups
+            .into_iter()
+            .enumerate()
+            .filter(|(_, g)| g.len() >= cfg.min_points)
+            .filter_map(|(k, indices)| {
+                let fit = fit_plane_indices(cloud, &indices)?;
+                Some(Candidate {
+                    plane_id: k as u16 + 1,
+                    indices,
+                    normal: fit.normal,
+                    offset: fit.offset,
+                })
+            })
+            .collect();
+        let (mut roles, order_free) = self.identify(&cands)?;
+
+        let sensor = Vector3::zeros();
+        // Order the boards (and catch near-parallel ones) on the plain fits first.
+        let rough = |roles: &[&Candidate; 3]| {
+            roles.map(|c| Plane {
+                normal: c.normal,
+                offset: c.offset,
+            })
+        };
+        match Frame321::build(&rough(&roles), &sensor, cfg.min_plane_angle_deg) {
+            Err(FrameError::WrongWayRound) if order_free => roles.swap(1, 2),
+            Err(e) => return Err(StageError::failed(e.to_string())),
+            Ok(_) => {}
+        }
+        let fit = self.joint_fit(&beams, &roles)?;
+        let frame = Frame321::build(&fit.planes(), &sensor, cfg.min_plane_angle_deg)
+            .map_err(|e| StageError::failed(e.to_string()))?;
+
+        let cov = fit.covariance.as_ref();
+        let sigma = cov.map(|c| frame_sigma(&fit.fitted, c));
+        let offset_sigma = match (cov, cfg.estimate_range_offset) {
+            (Some(c), true) => c[(9, 9)].max(0.0).sqrt(),
+            _ => 0.0,
+        };
+
+        let planes_json: Vec<Value> = (0..3)
+            .map(|k| {
+                let (pa, (count, rms_range, rms_normal)) = (&fit.fitted[k], fit.stats[k]);
+                json!({
+                    "role": ROLE_NAMES[k],
+                    "plane_id": roles[k].plane_id,
+                    "normal": round_vec(&pa.plane.normal, 9),
+                    "offset_mm": round(pa.plane.offset * 1e3, 3),
+                    "inliers": count,
+                    "trimmed": roles[k].indices.len() - count,
+                    "rms_mm": round(rms_normal * 1e3, 3),
+                    "range_rms_mm": round(rms_range * 1e3, 3),
+                })
+            })
+            .collect();
+        let mut diagnostics = self.frame_diagnostics(&frame, &fit.planes());
+        diagnostics["method"] = json!(if cfg.estimate_range_offset {
+            "joint least squares of the three planes and the range offset over every inlier, in range residuals along each beam"
+        } else {
+            "least squares planes over every inlier, in range residuals along each beam (range offset not estimated)"
+        });
+        diagnostics["planes"] = json!(planes_json);
+        diagnostics["trim_rounds"] = json!(fit.iterations);
+        diagnostics["gauss_newton_iterations"] = json!(fit.gauss_newton_iterations);
+        diagnostics["board_order"] = json!(if order_free {
+            "right-hand rule (no board hints)"
+        } else {
+            "board hints"
+        });
+        diagnostics["range_offset"] = json!({
+            "estimated": cfg.estimate_range_offset,
+            "offset_mm": round(fit.offset_m * 1e3, 4),
+            "sigma_mm": round(offset_sigma * 1e3, 4),
+            "convention": "measured range = true range + offset; deskew subtracts it",
+        });
+        diagnostics["sigma"] = match sigma {
+            Some(s) => s,
+            None => json!({ "method": "unavailable: singular normal matrix" }),
+        };
+        let mut cal = Calibration::from_world_from_rotation(frame.world_from_rotation());
+        cal.rotation_from_world = to_rows(&frame.rotation_from_world());
+        cal.range_offset_m = fit.offset_m;
+        cal.range_offset_sigma_m = offset_sigma;
+        cal.diagnostics = diagnostics;
+        Ok(cal)
+    }
+
+    /// The joint fit (module `joint`): plain TLS planes of the groups and the profile offset
+    /// start it, then rounds of the range-space Gauss-Newton fit and trimming.
+    fn joint_fit(&self, beams: &Beams, roles: &[&Candidate; 3]) -> Result<JointFit, StageError> {
+        let cfg = &self.config;
+        let estimate = cfg.estimate_range_offset;
+        let min_cos = cfg.max_incidence_deg.to_radians().cos();
+        let moments: Vec<Moments> = roles
+            .iter()
+            .map(|c| Moments::gather(beams, &c.indices))
+            .collect();
+        let mut offset_m = if estimate {
+            joint::best_offset(&moments, cfg.max_range_offset_m)
+        } else {
+            0.0
+        };
+        let mut planes: Vec<Plane> = moments.iter().map(|m| m.plane(offset_m).plane).collect();
+        let mut kept: Vec<Vec<u32>> = roles.iter().map(|c| c.indices.clone()).collect();
+        let mut rounds = 0;
+        loop {
+            rounds += 1;
+            for (k, set) in kept.iter().enumerate() {
+                if set.len() < cfg.min_points {
+                    return Err(StageError::failed(format!(
+                        "{} (plane_id {}) keeps only {} of {} points after trimming (min_points {}): the plane is too rough or mostly not a plane",
+                        ROLE_NAMES[k],
+                        roles[k].plane_id,
+                        set.len(),
+                        roles[k].indices.len(),
+                        cfg.min_points
+                    )));
+                }
+            }
+            let fit = joint::fit_in_range(beams, &kept, &planes, offset_m, estimate, min_cos);
+            if fit.offset_m.abs() > cfg.max_range_offset_m {
+                return Err(StageError::failed(format!(
+                    "the range offset came out as {:.1} mm, beyond max_range_offset_m ({:.1} mm): the planes do not fit a constant offset",
+                    fit.offset_m * 1e3,
+                    cfg.max_range_offset_m * 1e3
+                )));
+            }
+            planes = fit.planes.iter().map(|p| p.plane).collect();
+            offset_m = fit.offset_m;
+            let done = |fit: joint::RangeFit| JointFit {
+                fitted: fit.planes,
+                offset_m: fit.offset_m,
+                covariance: fit.covariance,
+                stats: fit.stats,
+                iterations: rounds,
+                gauss_newton_iterations: fit.iterations,
+            };
+            if rounds >= cfg.max_iterations {
+                return Ok(done(fit));
+            }
+            // Robust sigma of each plane in range units, over its whole group.
+            let thresholds: Vec<f64> = (0..3)
+                .map(|k| {
+                    let mut abs: Vec<f64> = roles[k]
+                        .indices
+                        .par_iter()
+                        .filter_map(|&i| {
+                            joint::range_residual(
+                                &planes[k],
+                                &beams.point(i as usize),
+                                &beams.direction(i as usize),
+                                offset_m,
+                            )
+                        })
+                        .map(f64::abs)
+                        .collect();
+                    if abs.is_empty() {
+                        return TRIM_FLOOR_M;
+                    }
+                    let mid = abs.len() / 2;
+                    let (_, median, _) = abs.select_nth_unstable_by(mid, f64::total_cmp);
+                    (cfg.trim_sigma * 1.4826 * *median).max(TRIM_FLOOR_M)
+                })
+                .collect();
+            let next: Vec<Vec<u32>> = (0..3)
+                .map(|k| {
+                    roles[k]
+                        .indices
+                        .par_iter()
+                        .copied()
+                        .filter(|&i| {
+                            let (p, d) = (beams.point(i as usize), beams.direction(i as usize));
+                            let own = joint::range_residual(&planes[k], &p, &d, offset_m)
+                                .is_some_and(|e| e.abs() <= thresholds[k]);
+                            // Near another calibration plane (where two planes meet) a point's plane is ambiguous.
+                            let q = p - d * offset_m;
+                            own && (0..3)
+                                .all(|j| j == k || planes[j].distance(&q).abs() > thresholds[j])
+                        })
+                        .collect()
+                })
+                .collect();
+            if next == kept {
+                return Ok(done(fit));
+            }
+            kept = next;
+        }
+    }
+
+    /// Diagnostics every source shares: angles, special points, paper angles, the sensor.
+    fn frame_diagnostics(&self, frame: &Frame321, planes: &[Plane; 3]) -> Value {
+        let [dx, dy, dz] = self.config.special_points_m;
+        let special = [
+            ("o2", Vector3::zeros()),
+            ("E", Vector3::new(dx, 0.0, 0.0)),
+            ("F", Vector3::new(0.0, dy, 0.0)),
+            ("G", Vector3::new(0.0, 0.0, dz)),
+        ];
+        let t_rw = frame.rotation_from_world();
+        let t_wr = frame.world_from_rotation();
+        let mut diagnostics = json!({
+            "angles_between_planes_deg": {
+                "ground_board_x": round(plane_angle_deg(&planes[0].normal, &planes[1].normal), 4),
+                "ground_board_y": round(plane_angle_deg(&planes[0].normal, &planes[2].normal), 4),
+                "board_x_board_y": round(plane_angle_deg(&planes[1].normal, &planes[2].normal), 4),
+            },
+            "sensor_in_world_mm": round_vec(&(t_wr.fixed_view::<3, 1>(0, 3) * 1e3).into_owned(), 3),
+        });
+        diagnostics["special_points"] = special_points_json(&t_rw, &special);
+        diagnostics["paper_angles"] = paper_angles_json(&t_wr);
+        diagnostics
+    }
+
+    fn from_planes(&self, planes: &[Plane; 3]) -> Result<Calibration, StageError> {
+        let frame = Frame321::build(planes, &Vector3::zeros(), self.config.min_plane_angle_deg)
+            .map_err(|e| StageError::failed(format!("option `planes`: {e}")))?;
+        let mut diagnostics = self.frame_diagnostics(&frame, planes);
+        diagnostics["method"] = json!("plane equations given in the options");
+        diagnostics["planes"] = json!((0..3)
+            .map(|k| json!({ "role": ROLE_NAMES[k], "normal": round_vec(&planes[k].normal, 9), "offset_mm": round(planes[k].offset * 1e3, 3) }))
+            .collect::<Vec<_>>());
+        diagnostics["sigma"] = json!({ "method": "unavailable: planes given directly" });
+        let mut cal = Calibration::from_world_from_rotation(frame.world_from_rotation());
+        cal.rotation_from_world = to_rows(&frame.rotation_from_world());
+        cal.diagnostics = diagnostics;
+        Ok(cal)
+    }
+
+    fn from_pairs(&self, pairs: &[PointPair]) -> Result<Calibration, StageError> {
+        let world: Vec<Vector3<f64>> = pairs.iter().map(|p| Vector3::from(p.world_m)).collect();
+        let rotation: Vec<Vector3<f64>> =
+            pairs.iter().map(|p| Vector3::from(p.rotation_m)).collect();
+        let affine = affine_from_pairs(&world, &rotation)
+            .ok_or_else(|| StageError::param("point_pairs", "the world points are coplanar (or repeated): they cannot determine a 3-D transform"))?;
+        let linear = affine.fixed_view::<3, 3>(0, 0).into_owned();
+        let orthonormality = (linear.transpose() * linear - Matrix3::identity())
+            .abs()
+            .max();
+        // The paper's rounded numbers are ~0.002 off orthonormal; 0.05 means pairs that do not
+        // describe a rigid motion at all.
+        if orthonormality > 0.05 || linear.determinant() <= 0.0 {
+            return Err(StageError::param(
+                "point_pairs",
+                format!("the pairs are not a rigid motion (max |A^T A - I| = {orthonormality:.4}, det = {:.4})", linear.determinant()),
+            ));
+        }
+        let rotation_part = nearest_rotation(&linear)
+            .ok_or_else(|| StageError::param("point_pairs", "no rotation fits the pairs"))?;
+        let t_rw = pose(
+            &rotation_part,
+            &affine.fixed_view::<3, 1>(0, 3).into_owned(),
+        );
+        let t_wr = t_rw
+            .try_inverse()
+            .ok_or_else(|| StageError::failed("singular pose"))?;
+        let residuals: Vec<Value> = pairs
+            .iter()
+            .zip(world.iter().zip(&rotation))
+            .map(|(p, (w, r))| {
+                let moved = t_rw.fixed_view::<3, 3>(0, 0) * w + t_rw.fixed_view::<3, 1>(0, 3);
+                json!({ "name": p.name, "residual_mm": round((moved - r).norm() * 1e3, 3) })
+            })
+            .collect();
+        let diagnostics = json!({
+            "method": "point pairs given in the options: linear solve of the paper's equation (3), then the nearest rotation",
+            "linear_rotation_from_world": to_rows(&affine),
+            "linear_orthonormality_error": round(orthonormality, 6),
+            "pair_residuals_after_orthonormalising": residuals,
+            "paper_angles": paper_angles_json(&t_wr),
+            "sigma": { "method": "unavailable: point pairs given directly" },
+        });
+        let mut cal = Calibration::from_world_from_rotation(t_wr);
+        cal.rotation_from_world = to_rows(&t_rw);
+        cal.diagnostics = diagnostics;
+        Ok(cal)
+    }
+}
+
+/// The result of the joint fit, in role order [ground, board_x, board_y].
+struct JointFit {
+    fitted: Vec<PlaneAt>,
+    offset_m: f64,
+    covariance: Option<DMatrix<f64>>,
+    /// Per plane: points used, RMS in range, RMS orthogonal (metres).
+    stats: Vec<(usize, f64, f64)>,
+    /// Refit-and-trim rounds, and Gauss-Newton steps in the last round.
+    iterations: usize,
+    gauss_newton_iterations: usize,
+}
+
+impl JointFit {
+    fn planes(&self) -> [Plane; 3] {
+        [
+            self.fitted[0].plane,
+            self.fitted[1].plane,
+            self.fitted[2].plane,
+        ]
+    }
+}
+
+/// 1-sigma of the origin (mm, along W's axes) and of each axis' direction (deg), by linear
+/// propagation of the plane parameters' covariance through the frame construction
+/// (central differences).
+fn frame_sigma(fitted: &[PlaneAt], cov: &DMatrix<f64>) -> Value {
+    let base = Frame321::build(
+        &[fitted[0].plane, fitted[1].plane, fitted[2].plane],
+        &Vector3::zeros(),
+        0.0,
+    );
+    let Ok(base) = base else {
+        return json!({ "method": "unavailable" });
+    };
+    let outputs =
+        |frame: &Frame321| -> [Vector3<f64>; 4] { [frame.origin, frame.x, frame.y, frame.z] };
+    const STEP: f64 = 1e-7;
+    let mut jac = DMatrix::<f64>::zeros(12, 9);
+    for param in 0..9 {
+        let evaluate = |sign: f64| -> Option<[Vector3<f64>; 4]> {
+            let planes: [Plane; 3] = std::array::from_fn(|k| {
+                let mut delta = [0.0; 3];
+                if param / 3 == k {
+                    delta[param % 3] = sign * STEP;
+                }
+                joint::perturbed(&fitted[k], delta)
+            });
+            Frame321::build(&planes, &Vector3::zeros(), 0.0)
+                .ok()
+                .map(|f| outputs(&f))
+        };
+        let (Some(plus), Some(minus)) = (evaluate(1.0), evaluate(-1.0)) else {
+            return json!({ "method": "unavailable" });
+        };
+        for block in 0..4 {
+            let d = (plus[block] - minus[block]) / (2.0 * STEP);
+            for c in 0..3 {
+                jac[(3 * block + c, param)] = d[c];
+            }
+        }
+    }
+    let plane_cov = cov.view((0, 0), (9, 9)).into_owned();
+    let out = &jac * plane_cov * jac.transpose();
+    let block = |b: usize| Matrix3::from_fn(|i, j| out[(3 * b + i, 3 * b + j)]);
+    let rot_wr = base.rotation().transpose();
+    let origin_w = rot_wr * block(0) * rot_wr.transpose();
+    let axis_deg = |b: usize| block(b).trace().max(0.0).sqrt().to_degrees();
+    json!({
+        "method": "sandwich covariance of the joint fit (every point's residual), propagated linearly through the frame construction",
+        "origin_mm": [
+            round(origin_w[(0, 0)].max(0.0).sqrt() * 1e3, 4),
+            round(origin_w[(1, 1)].max(0.0).sqrt() * 1e3, 4),
+            round(origin_w[(2, 2)].max(0.0).sqrt() * 1e3, 4),
+        ],
+        "origin_total_mm": round(origin_w.trace().max(0.0).sqrt() * 1e3, 4),
+        "axes_deg": { "x": round(axis_deg(1), 5), "y": round(axis_deg(2), 5), "z": round(axis_deg(3), 5) },
+    })
+}
+
+fn special_points_json(t_rw: &Matrix4<f64>, points: &[(&str, Vector3<f64>)]) -> Value {
+    let mut out = serde_json::Map::new();
+    for (name, w) in points {
+        let r = t_rw.fixed_view::<3, 3>(0, 0) * w + t_rw.fixed_view::<3, 1>(0, 3);
+        out.insert((*name).into(), json!({ "world_mm": round_vec(&(w * 1e3), 3), "rotation_mm": round_vec(&(r * 1e3), 3) }));
+    }
+    Value::Object(out)
+}
+
+fn paper_angles_json(t_wr: &Matrix4<f64>) -> Value {
+    let ([tx, tz, ty], delta) = paper_angles(t_wr);
+    json!({
+        "convention": "world_from_rotation = Rx(theta_x) Rz(theta_z) Ry(theta_y) Trans(delta) (paper section 3.1); a reference only",
+        "theta_x_deg": round(tx, 5),
+        "theta_z_deg": round(tz, 5),
+        "theta_y_deg": round(ty, 5),
+        "delta_mm": round_vec(&(delta * 1e3), 3),
+    })
+}
+
+fn summary_of(cal: &Calibration, output: &str) -> Value {
+    let d = &cal.diagnostics;
+    json!({
+        "output": output,
+        "origin_in_rotation_mm": round_vec(&(cal.origin_in_rotation() * 1e3), 3),
+        "range_offset_mm": round(cal.range_offset_m * 1e3, 4),
+        "range_offset_sigma_mm": round(cal.range_offset_sigma_m * 1e3, 4),
+        "angles_between_planes_deg": d.get("angles_between_planes_deg").cloned().unwrap_or(Value::Null),
+        "sigma": d.get("sigma").cloned().unwrap_or(Value::Null),
+    })
+}
+
+fn round(v: f64, decimals: i32) -> f64 {
+    let s = 10f64.powi(decimals);
+    (v * s).round() / s
+}
+
+fn round_vec(v: &Vector3<f64>, decimals: i32) -> [f64; 3] {
+    [
+        round(v.x, decimals),
+        round(v.y, decimals),
+        round(v.z, decimals),
+    ]
+}
+
+fn fmt_vec(v: &Vector3<f64>) -> String {
+    format!("({:.3}, {:.3}, {:.3})", v.x, v.y, v.z)
+}
+
+#[cfg(test)]
+mod synth;
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,439 @@
+use super::synth::{generate, Generated, Sweep, MODE_025_25HZ, MODE_05_50HZ};
+use super::*;
+
+fn stage(options: Value) -> Calibrate321 {
+    let config: Calibrate321Config = serde_json::from_value(options).expect("options");
+    Calibrate321::new(config, &BuildContext::default()).expect("stage")
+}
+
+fn run_cloud(stage: &Calibrate321, cloud: PointCloud) -> Result<Calibration, StageError> {
+    let out = stage.run(&Input::single(Output::cloud(cloud)), &RunContext::default())?;
+    Ok(out.calibration.expect("calibration port").as_ref().clone())
+}
+
+/// (rotation error deg, origin error mm, range offset error mm) against the truth.
+fn errors(cal: &Calibration, truth: &Generated, bias_m: f64) -> (f64, f64, f64) {
+    let est = cal.rotation_from_world();
+    let r_est = est.fixed_view::<3, 3>(0, 0).into_owned();
+    let r_true = truth
+        .rotation_from_world
+        .fixed_view::<3, 3>(0, 0)
+        .into_owned();
+    let cos = (((r_est.transpose() * r_true).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let origin =
+        (cal.origin_in_rotation() - truth.rotation_from_world.fixed_view::<3, 1>(0, 3)).norm();
+    (
+        cos.acos().to_degrees(),
+        origin * 1e3,
+        (cal.range_offset_m - bias_m).abs() * 1e3,
+    )
+}
+
+fn paper_t_rw() -> Matrix4<f64> {
+    Matrix4::new(
+        0.017, -0.998, 0.010, 1.745167, -0.999, -0.017, -0.017, 1.180291, 0.017, -0.009, -0.999,
+        2.693927, 0.0, 0.0, 0.0, 1.0,
+    )
+}
+
+#[test]
+fn paper_plane_equations_through_the_stage() {
+    // Equations (4)-(6), converted from mm to m (d / 1000).
+    let s = stage(json!({
+        "planes": {
+            "ground": [-0.009, 0.017, 0.998, -2.696908],
+            "board_x": [0.999, 0.017, 0.042, -1.875577],
+            "board_y": [-0.017, 0.999, 0.028, -1.225352],
+        }
+    }));
+    assert!(s.ports().inputs.is_empty());
+    let out = s.run(&Input::default(), &RunContext::default()).unwrap();
+    let cal = out.calibration.unwrap();
+    let o2 = cal.origin_in_rotation() * 1e3;
+    assert!(
+        (o2 - Vector3::new(1745.17, 1180.29, 2693.93)).norm() < 5.0,
+        "o2 {o2:?}"
+    );
+    let (t, printed) = (cal.rotation_from_world(), paper_t_rw());
+    for i in 0..3 {
+        for j in 0..3 {
+            assert!((t[(i, j)] - printed[(i, j)]).abs() < 0.002, "({i},{j})");
+        }
+    }
+    let angles = &cal.diagnostics["angles_between_planes_deg"];
+    for key in ["ground_board_x", "ground_board_y", "board_x_board_y"] {
+        let a = angles[key].as_f64().unwrap();
+        assert!(
+            a > 85.0 && a < 90.0,
+            "{key} = {a}: the paper's planes are not quite perpendicular"
+        );
+    }
+    // Swapping the two boards is refused with its own message.
+    let swapped = stage(json!({
+        "planes": {
+            "ground": [-0.009, 0.017, 0.998, -2.696908],
+            "board_x": [-0.017, 0.999, 0.028, -1.225352],
+            "board_y": [0.999, 0.017, 0.042, -1.875577],
+        }
+    }));
+    let e = swapped
+        .run(&Input::default(), &RunContext::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("wrong way round"), "{e}");
+}
+
+#[test]
+fn paper_point_pairs_through_the_stage() {
+    let s = stage(json!({
+        "point_pairs": [
+            { "name": "o2", "world_m": [0.0, 0.0, 0.0], "rotation_m": [1.74517, 1.18029, 2.69393] },
+            { "name": "E", "world_m": [1.16895, 0.0, 0.0], "rotation_m": [1.76464, 0.01168, 2.71434] },
+            { "name": "F", "world_m": [0.0, 1.72822, 0.0], "rotation_m": [0.01727, 1.15121221, 2.67768] },
+            { "name": "G", "world_m": [0.0, 0.0, 2.66777], "rotation_m": [1.77102, 1.13413, 0.02668] },
+        ]
+    }));
+    let cal = s
+        .run(&Input::default(), &RunContext::default())
+        .unwrap()
+        .calibration
+        .unwrap();
+    let linear = from_rows_value(&cal.diagnostics["linear_rotation_from_world"]);
+    let printed = paper_t_rw();
+    for i in 0..3 {
+        for j in 0..3 {
+            assert!(
+                (linear[(i, j)] - printed[(i, j)]).abs() < 0.002,
+                "({i},{j})"
+            );
+            // The orthonormalised pose stays close to the printed matrix too.
+            assert!(
+                (cal.rotation_from_world()[(i, j)] - printed[(i, j)]).abs() < 0.003,
+                "pose ({i},{j})"
+            );
+        }
+        assert!(
+            (linear[(i, 3)] - printed[(i, 3)]).abs() < 1e-5,
+            "translation {i} within 0.01 mm"
+        );
+    }
+    cal.check().unwrap();
+    // Too few pairs and coplanar pairs are refused up front / at run time.
+    let few: Result<Calibrate321Config, _> = serde_json::from_value(
+        json!({ "point_pairs": [{ "world_m": [0, 0, 0], "rotation_m": [0, 0, 0] }] }),
+    );
+    let e = Calibrate321::new(few.unwrap(), &BuildContext::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("point_pairs") && e.contains("at least 4"), "{e}");
+}
+
+fn from_rows_value(v: &Value) -> Matrix4<f64> {
+    let rows: bedscan_pipeline::calibration::Rows4 = serde_json::from_value(v.clone()).unwrap();
+    bedscan_pipeline::calibration::from_rows(&rows)
+}
+
+/// The limits on a few seeds of both modes, with and without a 20 mm bias (the full
+/// sweep with more seeds is `accuracy_sweep`, ignored by default).
+#[test]
+fn synthetic_sweeps_meet_the_accuracy_targets() {
+    let s = stage(json!({}));
+    for (seed, mode) in [(1, MODE_025_25HZ), (2, MODE_05_50HZ)] {
+        for bias in [0.0, 0.02] {
+            let truth = generate(&Sweep::new(seed, mode, bias));
+            let cal = run_cloud(&s, truth.cloud.clone()).unwrap();
+            let (rot, origin, offset) = errors(&cal, &truth, bias);
+            assert!(
+                rot <= 0.02,
+                "seed {seed} bias {bias}: rotation error {rot} deg"
+            );
+            assert!(
+                origin <= 2.0,
+                "seed {seed} bias {bias}: origin error {origin} mm"
+            );
+            assert!(
+                offset <= 1.0,
+                "seed {seed} bias {bias}: offset error {offset} mm"
+            );
+            assert!(cal.range_offset_sigma_m > 0.0 && cal.range_offset_sigma_m < 0.001);
+            // The reported uncertainty is not wildly optimistic.
+            let sigma_origin = cal.diagnostics["sigma"]["origin_total_mm"]
+                .as_f64()
+                .unwrap();
+            assert!(
+                sigma_origin > 0.0 && origin <= 6.0 * sigma_origin + 0.3,
+                "origin error {origin} mm vs sigma {sigma_origin} mm"
+            );
+        }
+    }
+}
+
+#[test]
+fn without_offset_estimation_a_bias_moves_the_frame() {
+    // The control for the test above: the same 20 mm bias, not estimated, is visible.
+    let truth = generate(&Sweep::new(3, MODE_05_50HZ, 0.02));
+    let cal = run_cloud(
+        &stage(json!({ "estimate_range_offset": false })),
+        truth.cloud.clone(),
+    )
+    .unwrap();
+    let (_, origin, _) = errors(&cal, &truth, 0.02);
+    assert!(
+        origin > 5.0,
+        "a 20 mm bias left uncorrected should move o2 by more than 5 mm, got {origin}"
+    );
+    assert_eq!(cal.range_offset_m, 0.0);
+}
+
+#[test]
+fn board_hints_select_the_boards_and_a_swap_is_refused() {
+    let truth = generate(&Sweep::new(4, MODE_05_50HZ, 0.0));
+    let r = truth
+        .rotation_from_world
+        .fixed_view::<3, 3>(0, 0)
+        .into_owned();
+    // Board 2 is near the W plane y = 0, board 3 near x = 0: their normals are W's y and x.
+    let (nx, ny) = (r * Vector3::y(), r * Vector3::x());
+    let hinted =
+        stage(json!({ "board_x_hint": [nx.x, nx.y, nx.z], "board_y_hint": [ny.x, ny.y, ny.z] }));
+    let cal = run_cloud(&hinted, truth.cloud.clone()).unwrap();
+    let (rot, origin, _) = errors(&cal, &truth, 0.0);
+    assert!(rot < 0.02 && origin < 2.0);
+    assert_eq!(
+        cal.diagnostics["planes"][1]["plane_id"],
+        json!(truth.board_ids[0])
+    );
+    let swapped =
+        stage(json!({ "board_x_hint": [ny.x, ny.y, ny.z], "board_y_hint": [nx.x, nx.y, nx.z] }));
+    let e = run_cloud(&swapped, truth.cloud.clone())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("wrong way round"), "{e}");
+}
+
+#[test]
+fn a_missing_board_is_named() {
+    let mut sweep = Sweep::new(5, MODE_05_50HZ, 0.0);
+    sweep.without_board_y = true;
+    let truth = generate(&sweep);
+    let e = run_cloud(&stage(json!({})), truth.cloud.clone())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("a board is missing") && e.contains("found #"),
+        "{e}"
+    );
+    let r = truth
+        .rotation_from_world
+        .fixed_view::<3, 3>(0, 0)
+        .into_owned();
+    let (nx, ny) = (r * Vector3::y(), r * Vector3::x());
+    let hinted =
+        stage(json!({ "board_x_hint": [nx.x, nx.y, nx.z], "board_y_hint": [ny.x, ny.y, ny.z] }));
+    let e = run_cloud(&hinted, truth.cloud).unwrap_err().to_string();
+    assert!(e.contains("plane 3 (board over y) missing"), "{e}");
+}
+
+#[test]
+fn near_parallel_boards_are_refused() {
+    let mut sweep = Sweep::new(6, MODE_05_50HZ, 0.0);
+    sweep.without_board_y = true;
+    sweep.extra_board_deg = Some(8.0);
+    let truth = generate(&sweep);
+    let e = run_cloud(&stage(json!({})), truth.cloud)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("near-parallel")
+            && e.contains("plane 2 (board over x) and plane 3 (board over y)"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_third_board_like_plane_is_ambiguous_without_hints() {
+    let mut sweep = Sweep::new(7, MODE_05_50HZ, 0.0);
+    sweep.extra_board_deg = Some(60.0);
+    let truth = generate(&sweep);
+    let extra = truth
+        .cloud
+        .plane_id
+        .as_ref()
+        .unwrap()
+        .iter()
+        .filter(|&&id| id == 4)
+        .count();
+    assert!(extra > 1000, "the extra board is seen ({extra} points)");
+    // It is smaller than the real boards: the dominance rule decides whether that is enough.
+    let e = run_cloud(&stage(json!({ "dominance": 20.0 })), truth.cloud.clone())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("boards ambiguous"), "{e}");
+    assert!(
+        run_cloud(&stage(json!({})), truth.cloud).is_ok(),
+        "with the default dominance the two big boards win"
+    );
+}
+
+#[test]
+fn bad_inputs_and_options_are_clear_errors() {
+    let plain = PointCloud::from_points(Frame::Rotation, &[Vector3::zeros(); 3]);
+    let e = run_cloud(&stage(json!({})), plain.clone())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("plane_id") && e.contains("ransac_planes"), "{e}");
+    let e = run_cloud(&stage(json!({})), plain.with_plane_ids(vec![1, 1, 1]))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("alpha_deg"), "{e}");
+    let mut beams = plain.with_plane_ids(vec![1, 1, 1]);
+    beams.alpha_deg = Some(vec![0.0; 3].into());
+    beams.beam_angle_deg = Some(vec![90.0; 3].into());
+    let e = run_cloud(&stage(json!({})), beams).unwrap_err().to_string();
+    assert!(e.contains("plane 1 (ground) missing"), "{e}");
+    let mut world = plain.clone();
+    world.frame = Frame::World;
+    assert!(run_cloud(&stage(json!({})), world)
+        .unwrap_err()
+        .to_string()
+        .contains("frame W"));
+    let config: Calibrate321Config =
+        serde_json::from_value(json!({ "board_x_hint": [0, 1, 0] })).unwrap();
+    let e = Calibrate321::new(config, &BuildContext::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("board_y_hint"), "{e}");
+    let config: Calibrate321Config =
+        serde_json::from_value(json!({ "ground_hint": [0, 0, 0] })).unwrap();
+    assert!(Calibrate321::new(config, &BuildContext::default())
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("ground_hint"));
+    assert!(
+        serde_json::from_value::<Calibrate321Config>(json!({ "groud_hint": [0, 0, 1] })).is_err()
+    );
+}
+
+#[test]
+fn writes_a_calibration_file_that_loads_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("cal").join("calibration.yaml");
+    let truth = generate(&Sweep::new(8, MODE_025_25HZ, 0.015));
+    let s = stage(json!({ "output": path.to_str().unwrap() }));
+    let cal = run_cloud(&s, truth.cloud).unwrap();
+    let back = Calibration::load(&path).unwrap();
+    assert!(
+        (back.world_from_rotation() - cal.world_from_rotation())
+            .abs()
+            .max()
+            < 1e-12
+    );
+    assert_eq!(back.range_offset_m, cal.range_offset_m);
+    for key in [
+        "planes",
+        "angles_between_planes_deg",
+        "special_points",
+        "paper_angles",
+        "sigma",
+        "range_offset",
+    ] {
+        assert!(
+            !back.diagnostics[key].is_null(),
+            "diagnostics.{key} missing"
+        );
+    }
+    for name in ["o2", "E", "F", "G"] {
+        assert!(back.diagnostics["special_points"][name]["rotation_mm"].is_array());
+    }
+    // The world special points sit on W's axes at the configured distances.
+    assert_eq!(
+        back.diagnostics["special_points"]["F"]["world_mm"],
+        json!([0.0, 1000.0, 0.0])
+    );
+}
+
+/// The accuracy runner: `cargo test -p bedscan-stages --release calibrate_321::tests::accuracy_sweep -- --ignored --nocapture`.
+/// Full-rate sweeps (12 deg/s), 6 seeds x 2 modes x {0, 20 mm} bias; prints worst cases and
+/// the reported uncertainties, and asserts the limits.
+#[test]
+#[ignore]
+fn accuracy_sweep() {
+    let s = stage(json!({}));
+    let mut worst = [0.0f64; 3];
+    for mode in [MODE_025_25HZ, MODE_05_50HZ] {
+        for bias in [0.0, 0.02] {
+            for seed in 10..16 {
+                let mut sweep = Sweep::new(seed, mode, bias);
+                sweep.rate_deg_s = 12.0;
+                let truth = generate(&sweep);
+                let n = truth.cloud.len();
+                let start = std::time::Instant::now();
+                let cal = run_cloud(&s, truth.cloud.clone()).unwrap();
+                let elapsed = start.elapsed();
+                let (rot, origin, offset) = errors(&cal, &truth, bias);
+                let sigma = &cal.diagnostics["sigma"];
+                println!(
+                    "mode {:>4} beams bias {:>2} mm seed {seed}: {n} points, {elapsed:.2?}; rotation {rot:.5} deg (sigma axes {}), origin {origin:.3} mm (sigma {} mm), offset error {offset:.3} mm (sigma {:.3} mm)",
+                    mode.0,
+                    bias * 1e3,
+                    sigma["axes_deg"],
+                    sigma["origin_total_mm"],
+                    cal.range_offset_sigma_m * 1e3
+                );
+                worst = [
+                    worst[0].max(rot),
+                    worst[1].max(origin),
+                    worst[2].max(offset),
+                ];
+            }
+        }
+    }
+    println!(
+        "worst: rotation {:.5} deg, origin {:.3} mm, offset {:.3} mm",
+        worst[0], worst[1], worst[2]
+    );
+    assert!(worst[0] <= 0.02 && worst[1] <= 2.0 && worst[2] <= 1.0);
+}
+
+/// The shipped `pipelines/paper-table2.yaml` reproduces the paper (params substituted the
+/// simple way: the pipeline engine is not needed for two source stages).
+#[test]
+fn shipped_paper_pipeline_reproduces_section_4_1() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../pipelines/paper-table2.yaml"
+    );
+    let doc: serde_json::Value =
+        serde_yaml_ng::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let stages = doc["stages"].as_object().unwrap();
+    assert_eq!(stages.len(), 2);
+    for (id, options) in stages {
+        let mut options = options.clone();
+        let map = options.as_object_mut().unwrap();
+        assert_eq!(map.remove("type"), Some(json!("calibrate_321")));
+        map.remove("output"); // a ${param}: not written here
+        let cal = stage(options)
+            .run(&Input::default(), &RunContext::default())
+            .unwrap()
+            .calibration
+            .unwrap();
+        let (t, printed) = (cal.rotation_from_world(), paper_t_rw());
+        let tolerance_mm = if id == "from_equations" { 5.0 } else { 0.01 };
+        let o2_mm = cal.origin_in_rotation() * 1e3;
+        assert!(
+            (o2_mm - Vector3::new(1745.167, 1180.291, 2693.927)).norm() < tolerance_mm,
+            "{id}: o2 {o2_mm:?}"
+        );
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!(
+                    (t[(i, j)] - printed[(i, j)]).abs() < 0.003,
+                    "{id} ({i},{j})"
+                );
+            }
+        }
+    }
+}
