@@ -5,10 +5,18 @@
 use bedscan_pipeline::Registry;
 
 pub mod calibrate_321;
+pub mod decode_sick;
+pub mod deskew;
+pub mod plugin;
+pub mod transform;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<calibrate_321::Calibrate321>();
+    registry.register::<decode_sick::DecodeSick>();
+    registry.register::<deskew::Deskew>();
+    registry.register::<plugin::PluginStage>();
+    registry.register::<transform::Transform>();
 }
 
 /// A registry with every built-in stage.
