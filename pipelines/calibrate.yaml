@@ -8,6 +8,11 @@ params:
   capture: data/calibration.cola   # the calibration sweep (capture file)
   encoder: ""                      # encoder log CSV; empty when alpha comes from the telegrams
   calibration: out/calibration.yaml
+  ticks_per_rev: null      # telegram encoder block: ticks per platform revolution
+  zero_ticks: 0            # telegram encoder block: ticks at alpha = 0
+  rate_deg_s: null         # constant platform rate, when there is no encoder
+  time_offset_s: 0.0       # stamp -> beam 0 offset
+  r_m: 0.0168              # optical centre to rotation axis (paper: 16.8 mm)
 stages:
   decode:
     type: decode_sick
@@ -16,6 +21,12 @@ stages:
     type: deskew
     inputs: [decode]
     encoder_log: ${encoder}
+    ticks_per_rev: ${ticks_per_rev}
+    zero_ticks: ${zero_ticks}
+    rate_deg_s: ${rate_deg_s}
+    time_offset_s: ${time_offset_s}
+    r_m: ${r_m}
+    range_offset_m: 0.0    # raw ranges: calibrate_321 estimates the offset itself
   # Optional: a bay with other large flat surfaces (walls, a parked truck) needs a crop to the
   # ground patch and the two boards; a truck-bay file adds it with `extends:` and points `sor`
   # at it:

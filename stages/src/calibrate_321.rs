@@ -202,7 +202,7 @@ enum Source {
 fn unit_hint(name: &str, v: [f64; 3]) -> Result<Vector3<f64>, StageError> {
     let v = Vector3::from(v);
     let len = v.norm();
-    if !(len > 1e-9) || !len.is_finite() {
+    if len.is_nan() || len <= 1e-9 || !len.is_finite() {
         return Err(StageError::param(
             name,
             "must be a non-zero direction [x, y, z]",
@@ -343,9 +343,9 @@ impl Stage for Calibrate321 {
 
     fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
         let cal = match &self.givens {
-            Some(Source::Planes(planes)) => self.from_planes(planes)?,
-            Some(Source::Pairs(pairs)) => self.from_pairs(pairs)?,
-            None => self.from_cloud(input.cloud()?)?,
+            Some(Source::Planes(planes)) => self.calibrate_planes(planes)?,
+            Some(Source::Pairs(pairs)) => self.calibrate_pairs(pairs)?,
+            None => self.calibrate_cloud(input.cloud()?)?,
         };
         cal.check().map_err(|m| {
             StageError::failed(format!("the calibration is not a rigid motion: {m}"))
@@ -395,10 +395,7 @@ fn list(cands: &[&Candidate]) -> String {
 }
 
 /// The largest candidate if it dominates the rest, else an ambiguity message.
-fn dominant<'a>(
-    mut cands: Vec<&'a Candidate>,
-    dominance: f64,
-) -> Result<&'a Candidate, Vec<&'a Candidate>> {
+fn dominant(mut cands: Vec<&Candidate>, dominance: f64) -> Result<&Candidate, Vec<&Candidate>> {
     cands.sort_by_key(|c| std::cmp::Reverse(c.indices.len()));
     match cands.as_slice() {
         [one] => Ok(one),
@@ -516,7 +513,7 @@ impl Calibrate321 {
         }
     }
 
-    fn from_cloud(&self, cloud: &PointCloud) -> Result<Calibration, StageError> {
+    fn calibrate_cloud(&self, cloud: &PointCloud) -> Result<Calibration, StageError> {
         let cfg = &self.config;
         if !matches!(cloud.frame, Frame::Rotation | Frame::Unknown) {
             return Err(StageError::input(format!(
@@ -765,7 +762,7 @@ impl Calibrate321 {
         diagnostics
     }
 
-    fn from_planes(&self, planes: &[Plane; 3]) -> Result<Calibration, StageError> {
+    fn calibrate_planes(&self, planes: &[Plane; 3]) -> Result<Calibration, StageError> {
         let frame = Frame321::build(planes, &Vector3::zeros(), self.config.min_plane_angle_deg)
             .map_err(|e| StageError::failed(format!("option `planes`: {e}")))?;
         let mut diagnostics = self.frame_diagnostics(&frame, planes);
@@ -780,7 +777,7 @@ impl Calibrate321 {
         Ok(cal)
     }
 
-    fn from_pairs(&self, pairs: &[PointPair]) -> Result<Calibration, StageError> {
+    fn calibrate_pairs(&self, pairs: &[PointPair]) -> Result<Calibration, StageError> {
         let world: Vec<Vector3<f64>> = pairs.iter().map(|p| Vector3::from(p.world_m)).collect();
         let rotation: Vec<Vector3<f64>> =
             pairs.iter().map(|p| Vector3::from(p.rotation_m)).collect();

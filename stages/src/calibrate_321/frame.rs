@@ -15,7 +15,7 @@ impl Plane {
     pub fn from_equation(coefficients: [f64; 4]) -> Option<Plane> {
         let n = Vector3::new(coefficients[0], coefficients[1], coefficients[2]);
         let len = n.norm();
-        if !(len > 1e-12) || !coefficients[3].is_finite() {
+        if len.is_nan() || len <= 1e-12 || !coefficients[3].is_finite() {
             return None;
         }
         Some(Plane {
@@ -200,6 +200,7 @@ pub fn paper_angles(world_from_rotation: &Matrix4<f64>) -> ([f64; 3], Vector3<f6
     )
 }
 
+#[cfg(test)]
 /// Rx(a) Rz(c) Ry(b), angles in degrees (the inverse of [`paper_angles`]' rotation).
 pub fn paper_rotation(theta_x_deg: f64, theta_z_deg: f64, theta_y_deg: f64) -> Matrix3<f64> {
     let rx = nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), theta_x_deg.to_radians());

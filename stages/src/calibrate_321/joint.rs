@@ -393,6 +393,9 @@ pub fn fit_in_range(
 mod tests {
     use super::*;
 
+    /// x, y, z, alpha, theta columns.
+    type Columns = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+
     /// Points of one plane seen from the origin along known beams, with a range bias.
     fn biased_plane(
         normal: Vector3<f64>,
@@ -400,7 +403,7 @@ mod tests {
         bias: f64,
         alphas: &[f32],
         thetas: &[f32],
-    ) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    ) -> Columns {
         let (mut x, mut y, mut z, mut a, mut t) = (vec![], vec![], vec![], vec![], vec![]);
         for &alpha in alphas {
             for &theta in thetas {

@@ -121,7 +121,11 @@ pub fn generate(s: &Sweep) -> Generated {
     let n2 = Vector3::new(0.0, a2.cos(), a2.sin());
     let (b3, c3) = (jitter(tilt), jitter(tilt));
     let n3 = Vector3::new(b3.cos() * c3.cos(), b3.sin() * c3.cos(), c3.sin());
-    let board_ids: [u16; 2] = if s.seed % 2 == 0 { [2, 3] } else { [3, 2] };
+    let board_ids: [u16; 2] = if s.seed.is_multiple_of(2) {
+        [2, 3]
+    } else {
+        [3, 2]
+    };
     let ground = Surface {
         normal: Vector3::z(),
         point: Vector3::new(1.0, 1.0, 0.0),
