@@ -12,6 +12,7 @@ pub mod calibrate_321;
 pub mod decode_sick;
 pub mod deskew;
 pub mod plugin;
+pub mod read_las;
 pub mod segment_bed;
 pub mod transform;
 
@@ -22,6 +23,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<decode_sick::DecodeSick>();
     registry.register::<deskew::Deskew>();
     registry.register::<plugin::PluginStage>();
+    registry.register::<read_las::ReadLas>();
     registry.register::<segment_bed::SegmentBed>();
     registry.register::<transform::Transform>();
 }
