@@ -24,11 +24,13 @@ use serde::Deserialize;
 #[derive(Debug, Deserialize, JsonSchema)]
 pub struct PluginConfig {
     /// Path of the plugin library (relative paths are relative to the working directory).
+    /// Empty string: not given.
     #[serde(default)]
     pub path: Option<PathBuf>,
     /// Name of the plugin, looked up as `libbedscan_<name>.so` (Linux; `.dylib` on macOS,
     /// `bedscan_<name>.dll` on Windows) in each directory of `BEDSCAN_PLUGIN_PATH` in order,
-    /// then next to the `bedscan` executable. Letters, digits and `_` only.
+    /// then next to the `bedscan` executable. Letters, digits and `_` only. Empty string: not
+    /// given.
     #[serde(default)]
     pub name: Option<String>,
     /// The plugin's own options (any other key of the stage), e.g. `region_min: [..]`.
@@ -59,7 +61,10 @@ impl Stage for PluginStage {
         "Segment with a plugin (shared library, C ABI): labels like segment_bed, from another algorithm";
 
     fn new(config: PluginConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
-        let (path, option) = match (&config.path, &config.name) {
+        // An empty string is "not given" (a pipeline param left empty).
+        let path = config.path.filter(|p| !p.as_os_str().is_empty());
+        let name = config.name.filter(|n| !n.is_empty());
+        let (path, option) = match (&path, &name) {
             (Some(_), Some(_)) => {
                 return Err(StageError::param("path", "give `path` or `name`, not both"))
             }

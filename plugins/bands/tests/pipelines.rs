@@ -1,0 +1,175 @@
+//! Whole pipelines through the engine with each shipped plugin: `pipelines/compare-segmenters.yaml`
+//! (segment_bed and bands side by side, both measured) and a truck pipeline whose segmenter
+//! is the C example, on the simulated lab foam bed model.
+
+use std::path::{Path, PathBuf};
+
+use bedscan_pipeline::measurement::Measurement;
+use bedscan_sim::{simulate, Scene, Truth};
+use nalgebra::Vector3;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Simulates the lab foam bed scene into `dir`; returns its truth and the `--set`s that point
+/// a pipeline at the recording (true calibration, range bias corrected as calibration would).
+fn foam_recording(dir: &Path) -> (Truth, Vec<String>) {
+    let scene = Scene::load(&repo().join("pipelines/scenes/paper-lab-foam-bed.yaml")).unwrap();
+    let sim = simulate(&scene).unwrap();
+    sim.write_dir(dir).unwrap();
+    let t = sim.truth.clone();
+    let w = &t.world_from_rotation;
+    let sets = vec![
+        format!("capture={}", dir.join("capture.cola").display()),
+        format!("encoder={}", dir.join("encoder.csv").display()),
+        format!("r_m={}", t.sensor.r_m),
+        format!("time_offset_s={}", t.sensor.time_offset_s),
+        format!("range_offset_m={}", t.sensor.range_bias_m),
+        format!("world_from_rotation={}", serde_json::to_string(w).unwrap()),
+        format!("sensor_position=[{}, {}, {}]", w[0][3], w[1][3], w[2][3]),
+    ];
+    (t, sets)
+}
+
+/// Worst corner error (mm, 3-D) and the length / width / height errors (mm).
+fn errors(m: &Measurement, truth: &Truth) -> [f64; 4] {
+    let t = &truth.bed.as_ref().unwrap().figures;
+    let f = &m.figures;
+    let d = |a: [f64; 3], b: [f64; 3]| (Vector3::from(a) - Vector3::from(b)).norm();
+    let corner = [
+        d(f.a_mm, t.a_mm),
+        d(f.b_mm, t.b_mm),
+        d(f.c_mm, t.c_mm),
+        d(f.d_mm, t.d_mm),
+    ]
+    .into_iter()
+    .fold(0.0, f64::max);
+    [
+        corner,
+        (f.length_mm - t.length_mm).abs(),
+        (f.width_mm - t.width_mm).abs(),
+        (f.height_mm - t.height_mm).abs(),
+    ]
+}
+
+#[test]
+fn compare_segmenters_runs_both_branches_and_reports_both_measurements() {
+    let dir = tempfile::tempdir().unwrap();
+    let (truth, mut sets) = foam_recording(dir.path());
+    let bands = bedscan_plugin::testing::workspace_cdylib("bedscan_bands").unwrap();
+    sets.push("plugin=".into());
+    sets.push(format!("plugin_path={}", bands.display()));
+    let out = dir.path().join("out");
+    let registry = bedscan_stages::builtin_registry();
+    let result = bedscan_pipeline::run_file(
+        &repo().join("pipelines/compare-segmenters.yaml"),
+        &registry,
+        &sets,
+        Some(&out),
+    )
+    .unwrap();
+    for id in ["measure_builtin", "measure_plugin"] {
+        let m = result.outputs[id].measurement.as_ref().unwrap();
+        let e = errors(m, &truth);
+        eprintln!(
+            "{id}: worst corner {:.2} mm, length {:.2}, width {:.2}, height {:.2} mm",
+            e[0], e[1], e[2], e[3]
+        );
+        assert!(e.iter().all(|&v| v < 5.0), "{id}: errors {e:?} mm");
+    }
+    // Both branches read the same cloud and the plugin's labels reached bed_corners.
+    let labelled = result.outputs["segment_plugin"].cloud.as_ref().unwrap();
+    let world = result.outputs["world"].cloud.as_ref().unwrap();
+    assert!(
+        std::sync::Arc::ptr_eq(&labelled.x, &world.x),
+        "the plugin branch copied the coordinates"
+    );
+    assert_eq!(result.outputs["segment_plugin"].summary["plugin"], "bands");
+    assert!(out.join("report.json").is_file());
+}
+
+#[test]
+fn a_truck_pipeline_runs_with_the_c_plugin() {
+    let dir = tempfile::tempdir().unwrap();
+    let (truth, sets) = foam_recording(dir.path());
+    let plugin = bedscan_plugin::testing::build_c_plugin(
+        &repo().join("plugins/c-example/box_rule.c"),
+        "box_rule",
+        &[],
+        dir.path(),
+    )
+    .unwrap();
+    // The rule needs the expected bed box: here the true corners' bounding box, as a bay
+    // operator would enter it for a fixed parking spot.
+    let bed = &truth.bed.as_ref().unwrap().figures;
+    let corners = [bed.a_mm, bed.b_mm, bed.c_mm, bed.d_mm];
+    let lo = |k: usize| corners.iter().map(|c| c[k]).fold(f64::INFINITY, f64::min) / 1000.0;
+    let hi = |k: usize| {
+        corners
+            .iter()
+            .map(|c| c[k])
+            .fold(f64::NEG_INFINITY, f64::max)
+            / 1000.0
+    };
+    let top = lo(2) + truth.bed.as_ref().unwrap().figures.height_mm / 1000.0;
+    let pipeline = format!(
+        r#"
+name: foam-with-box-rule
+description: The lab foam bed measured with the C example segmenter.
+params:
+  capture: ""
+  encoder: ""
+  r_m: 0.0168
+  time_offset_s: 0.0
+  range_offset_m: 0.0
+  world_from_rotation: null
+  sensor_position: null
+stages:
+  decode: {{ type: decode_sick, file: "${{capture}}" }}
+  deskew:
+    type: deskew
+    inputs: [decode]
+    encoder_log: ${{encoder}}
+    r_m: ${{r_m}}
+    time_offset_s: ${{time_offset_s}}
+    range_offset_m: ${{range_offset_m}}
+  world: {{ type: transform, inputs: [deskew], world_from_rotation: "${{world_from_rotation}}" }}
+  segment:
+    type: plugin
+    inputs: [world]
+    path: {path}
+    bed_min: [{x0}, {y0}, {z0}]
+    bed_max: [{x1}, {y1}, {z1}]
+    cab_toward: "-y"
+    tolerance_m: 0.04
+  measure:
+    type: bed_corners
+    inputs: [segment]
+    sensor_position: "${{sensor_position}}"
+    length_mm: [1900, 2100]
+    width_mm: [1700, 1900]
+    height_mm: [450, 550]
+    repark_omega_deg: 1.0
+"#,
+        path = plugin.display(),
+        x0 = lo(0),
+        y0 = lo(1),
+        z0 = lo(2),
+        x1 = hi(0),
+        y1 = hi(1),
+        z1 = top,
+    );
+    let file = dir.path().join("foam-box-rule.yaml");
+    std::fs::write(&file, pipeline).unwrap();
+    let registry = bedscan_stages::builtin_registry();
+    let result = bedscan_pipeline::run_file(&file, &registry, &sets, None).unwrap();
+    assert_eq!(result.outputs["segment"].summary["plugin"], "box_rule");
+    let m = result.outputs["measure"].measurement.as_ref().unwrap();
+    let e = errors(m, &truth);
+    eprintln!(
+        "box_rule: worst corner {:.2} mm, length {:.2}, width {:.2}, height {:.2} mm",
+        e[0], e[1], e[2], e[3]
+    );
+    assert!(e.iter().all(|&v| v < 10.0), "box_rule errors {e:?} mm");
+}
