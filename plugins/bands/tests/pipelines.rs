@@ -173,3 +173,28 @@ stages:
     );
     assert!(e.iter().all(|&v| v < 10.0), "box_rule errors {e:?} mm");
 }
+
+#[test]
+fn a_segment_bed_stage_becomes_the_plugin_with_two_sets() {
+    let bands = bedscan_plugin::testing::workspace_cdylib("bedscan_bands").unwrap();
+    let sets = vec![
+        "segment_builtin.type=plugin".to_string(),
+        "ticks_per_rev=144000".into(),
+        "world_from_rotation=[[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]".into(),
+        "sensor_position=[0, 0, 3]".into(),
+        format!("segment_builtin.path={}", bands.display()),
+        "plugin=".into(),
+        format!("plugin_path={}", bands.display()),
+    ];
+    let registry = bedscan_stages::builtin_registry();
+    let pipeline = bedscan_pipeline::config::Pipeline::load(
+        &repo().join("pipelines/compare-segmenters.yaml"),
+        &sets,
+    )
+    .unwrap();
+    // Validation builds every stage: the plugin is loaded and its create dry-run on the
+    // options written for segment_bed.
+    pipeline.validate(&registry).unwrap();
+    let spec = pipeline.stage("segment_builtin").unwrap();
+    assert_eq!(spec.type_name, "plugin");
+}
