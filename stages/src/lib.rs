@@ -8,6 +8,7 @@ pub mod bed_corners;
 pub mod bed_fit;
 #[cfg(test)]
 pub(crate) mod bed_scene_test;
+pub mod calibrate_321;
 pub mod decode_sick;
 pub mod deskew;
 pub mod plugin;
@@ -18,6 +19,7 @@ pub mod transform;
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<bed_corners::BedCorners>();
+    registry.register::<calibrate_321::Calibrate321>();
     registry.register::<decode_sick::DecodeSick>();
     registry.register::<deskew::Deskew>();
     registry.register::<plugin::PluginStage>();
