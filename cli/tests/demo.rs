@@ -1,0 +1,145 @@
+//! `bedscan demo` end to end, as a user runs it: simulate, calibrate, measure; then check that
+//! every output exists, parses, and agrees with the simulator's truth.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use bedscan_pipeline::labels;
+use bedscan_pipeline::Frame;
+
+fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+#[test]
+fn demo_runs_end_to_end_and_agrees_with_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    // A coarser sweep (the platform turns 4x faster) keeps the debug-build test quick.
+    let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
+        .current_dir(workspace_root())
+        .args(["demo", "--speedup", "4", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    for figure in ["length", "width", "height", "A x", "omega"] {
+        assert!(
+            stdout.contains(figure),
+            "table row {figure} missing:\n{stdout}"
+        );
+    }
+
+    // The comparison: every figure within its reported 1-sigma times 4, plus 1 mm for the
+    // millimetre quantisation of the simulated ranges; the sigma itself must be sane.
+    let demo = read_json(&out.join("demo.json"));
+    let rows = demo["rows"].as_array().expect("rows");
+    assert_eq!(rows.len(), 7);
+    for row in rows {
+        let (name, error, sigma) = (
+            row["figure"].as_str().unwrap(),
+            row["error"].as_f64().unwrap(),
+            row["sigma"].as_f64().unwrap(),
+        );
+        let unit = row["unit"].as_str().unwrap();
+        let floor = if unit == "deg" { 0.005 } else { 1.0 };
+        assert!(
+            sigma.is_finite() && sigma > 0.0 && sigma < if unit == "deg" { 0.2 } else { 20.0 },
+            "{name}: sigma {sigma}"
+        );
+        assert!(
+            error.abs() <= 4.0 * sigma + floor,
+            "{name}: error {error} {unit} against 1-sigma {sigma}"
+        );
+    }
+    let cal = &demo["calibration"];
+    assert!(cal["rotation_error_deg"].as_f64().unwrap() < 0.05, "{cal}");
+    assert!(cal["origin_error_mm"].as_f64().unwrap() < 5.0, "{cal}");
+    let truth = read_json(&out.join("sweeps/truck/truth.json"));
+    assert_eq!(demo["truth"]["length_mm"], truth["bed"]["length_mm"]);
+
+    // Both runs' reports, with the measurement in the truck's.
+    read_json(&out.join("calibration/report.json"));
+    let report = read_json(&out.join("truck/report.json")).to_string();
+    assert!(
+        report.contains("\"length_mm\""),
+        "no measurement in the truck report"
+    );
+    bedscan_pipeline::calibration::Calibration::load(&out.join("calibration.yaml")).unwrap();
+
+    // LAS dumps read back: raw >= cleaned, segmented in W with the bed's labels.
+    let raw = bedscan_pipeline::las::read_las(&out.join("truck-raw.las")).unwrap();
+    let cleaned = bedscan_pipeline::las::read_las(&out.join("truck-cleaned.las")).unwrap();
+    let segmented = bedscan_pipeline::las::read_las(&out.join("truck-segmented.las")).unwrap();
+    assert!(!cleaned.is_empty() && cleaned.len() <= raw.len());
+    assert_eq!(segmented.frame, Frame::World);
+    let seg_labels = segmented.label.as_ref().expect("classification");
+    for l in [
+        labels::BED_FLOOR,
+        labels::WALL_FRONT,
+        labels::WALL_REAR,
+        labels::WALL_LEFT,
+        labels::WALL_RIGHT,
+    ] {
+        assert!(
+            seg_labels.contains(&l),
+            "no point labelled {l} ({:?})",
+            labels::name(l)
+        );
+    }
+    let planes = bedscan_pipeline::las::read_las(&out.join("calibration-planes.las")).unwrap();
+    assert!(planes.plane_id.is_some());
+
+    // The pictures are well-formed SVG showing the measured figures.
+    for name in ["bed-top.svg", "bed-side.svg", "calibration.svg"] {
+        let text = std::fs::read_to_string(out.join(name)).unwrap();
+        let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(doc.root_element().tag_name().name(), "svg");
+    }
+    let top = std::fs::read_to_string(out.join("bed-top.svg")).unwrap();
+    let length = demo["measurement"]["length_mm"].as_f64().unwrap();
+    assert!(top.contains(&format!("length {length:.1} mm")));
+    let calib = std::fs::read_to_string(out.join("calibration.svg")).unwrap();
+    for plane in [
+        "(ground)",
+        "(board over the x axis)",
+        "(board over the y axis)",
+    ] {
+        assert!(
+            calib.contains(plane),
+            "calibration picture does not name {plane}"
+        );
+    }
+}
+
+#[test]
+fn demo_refuses_bad_arguments_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
+        .current_dir(dir.path())
+        .args(["demo", "--speedup", "0.5", "--out"])
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--speedup"));
+    let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
+        .current_dir(dir.path())
+        .args(["demo", "--truck-scene", "no/such/scene.yaml", "--out"])
+        .arg(dir.path().join("y"))
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(stderr.contains("no/such/scene.yaml"), "{stderr}");
+}
