@@ -75,6 +75,7 @@ commands! {
     graph => Graph,
     stages => Stages,
     simulate => Simulate,
+    demo => Demo,
 }
 
 /// bedscan: measure a truck's cargo bed from one sweep of a rotating SICK LMS1xx.

@@ -13,7 +13,7 @@ use bedscan_pipeline::calibration::{from_rows, Calibration};
 use bedscan_pipeline::config::Pipeline;
 use bedscan_pipeline::exec::{RunOptions, RunResult};
 use bedscan_pipeline::measurement::Measurement;
-use bedscan_pipeline::{Frame, PointCloud};
+use bedscan_pipeline::Frame;
 use bedscan_render::RenderOptions;
 use bedscan_sim::{Scene, Simulation, Truth};
 use nalgebra::{Matrix3, Vector3};
@@ -113,11 +113,12 @@ pub fn run(args: Args) -> Result<(), Failure> {
     // 2. Calibration: the pipeline writes the calibration file the truck pipeline reads.
     let calibration_file = out.join("calibration.yaml");
     let mut cal_sets = sweep_params(&cal_dir, &cal_sim);
-    cal_sets.push(format!("calibration={}", calibration_file.display()));
+    cal_sets.push(("calibration".into(), calibration_file.display().to_string()));
     let t1 = Instant::now();
     let cal_run = run_pipeline(
         &bundled(&args.calibration_pipeline),
         &cal_sets,
+        &[],
         &out.join("calibration"),
         &[("ransac_planes", out.join("calibration-planes.las"))],
         args.threads,
@@ -139,12 +140,12 @@ pub fn run(args: Args) -> Result<(), Failure> {
 
     // 3. The truck: decode, deskew, transform with the calibration, clean, segment, measure.
     let mut truck_sets = sweep_params(&truck_dir, &truck_sim);
-    truck_sets.push(format!("calibration={}", calibration_file.display()));
-    truck_sets.extend(args.sets.iter().cloned());
+    truck_sets.push(("calibration".into(), calibration_file.display().to_string()));
     let t2 = Instant::now();
     let truck_run = run_pipeline(
         &bundled(&args.truck_pipeline),
         &truck_sets,
+        &args.sets,
         &out.join("truck"),
         &[
             ("transform", out.join("truck-raw.las")),
@@ -187,6 +188,15 @@ pub fn run(args: Args) -> Result<(), Failure> {
             .clone()
             .filter(|c| c.frame == Frame::World && c.label.is_some() && o.measurement.is_none())
     });
+    // The truck pipeline may clean by labelling (segment_bed marks dust as noise) rather
+    // than with an `sor` stage: then the cleaned dump is the segmented cloud without noise.
+    let cleaned_path = out.join("truck-cleaned.las");
+    let has_cleaned = truck_run.records.iter().any(|r| r.dump.as_ref().is_some_and(|d| d.path == cleaned_path));
+    if let (false, Some(cloud)) = (has_cleaned, &segmented) {
+        let keep: Vec<bool> = cloud.labels_or_default().iter().map(|&l| l != bedscan_pipeline::labels::NOISE).collect();
+        bedscan_pipeline::las::write_las(&cleaned_path, &cloud.filter(&keep)).map_err(Failure::run)?;
+        files.push(cleaned_path);
+    }
     if let Some(cloud) = &segmented {
         files.push(picture(
             &out.join("bed-top.svg"),
@@ -268,30 +278,46 @@ fn load_scene(path: &Path, speedup: f64) -> Result<Scene, Failure> {
     Ok(scene)
 }
 
-/// `capture` and `encoder` params for a simulated sweep (encoder empty when the angle is in
-/// the telegrams).
-fn sweep_params(dir: &Path, sim: &Simulation) -> Vec<String> {
-    let encoder = if sim.encoder_csv.is_some() {
-        dir.join("encoder.csv").display().to_string()
-    } else {
-        String::new()
-    };
-    vec![
-        format!("capture={}", dir.join("capture.cola").display()),
-        format!("encoder={encoder}"),
-    ]
+/// The params a pipeline needs for a simulated sweep: the capture, the encoder log (empty
+/// when the angle is in the telegrams) and the sensor settings truth.json records (what a
+/// user reads off the hardware: r, time offset, encoder ticks).
+fn sweep_params(dir: &Path, sim: &Simulation) -> Vec<(String, String)> {
+    let truth = &sim.truth;
+    let encoder = if sim.encoder_csv.is_some() { dir.join("encoder.csv").display().to_string() } else { String::new() };
+    let mut params = vec![
+        ("capture".to_string(), dir.join("capture.cola").display().to_string()),
+        ("encoder".to_string(), encoder),
+        ("r_m".to_string(), truth.sensor.r_m.to_string()),
+        ("time_offset_s".to_string(), truth.sensor.time_offset_s.to_string()),
+    ];
+    if let Some(ticks) = truth.encoder.ticks_per_rev {
+        params.push(("ticks_per_rev".to_string(), ticks.to_string()));
+    }
+    if let Some(zero) = truth.encoder.zero_ticks {
+        params.push(("zero_ticks".to_string(), zero.to_string()));
+    }
+    params
 }
 
 /// Loads, plans and runs a pipeline, with a LAS dump for the first stage of each listed type.
 fn run_pipeline(
     path: &Path,
-    sets: &[String],
+    sets: &[(String, String)],
+    extra_sets: &[String],
     out_dir: &Path,
     dumps: &[(&str, PathBuf)],
     threads: Option<usize>,
 ) -> Result<RunResult, Failure> {
     let registry = bedscan_stages::builtin_registry();
-    let mut pipeline = Pipeline::load(path, sets)?;
+    // Pass only the params the pipeline declares (a truck type need not have them all).
+    let declared = Pipeline::load(path, &[])?;
+    let sets: Vec<String> = sets
+        .iter()
+        .filter(|(name, _)| declared.params.iter().any(|(p, _)| p == name))
+        .map(|(name, value)| format!("{name}={value}"))
+        .chain(extra_sets.iter().cloned())
+        .collect();
+    let mut pipeline = Pipeline::load(path, &sets)?;
     for (type_name, dump) in dumps {
         if let Some(stage) = pipeline
             .stages
