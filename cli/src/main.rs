@@ -2,5 +2,8 @@
 
 fn main() {
     let registry = bedscan_stages::builtin_registry();
-    println!("bedscan: {} stage types registered", registry.names().count());
+    println!(
+        "bedscan: {} stage types registered",
+        registry.names().count()
+    );
 }

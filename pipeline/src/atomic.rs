@@ -16,18 +16,27 @@ where
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
-    std::fs::create_dir_all(dir).map_err(|e| StageError::file(dir, format!("cannot create directory: {e}")))?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| StageError::file(dir, format!("cannot create directory: {e}")))?;
     let mut tmp = tempfile::Builder::new()
-        .prefix(&format!(".{}.", path.file_name().and_then(|n| n.to_str()).unwrap_or("out")))
+        .prefix(&format!(
+            ".{}.",
+            path.file_name().and_then(|n| n.to_str()).unwrap_or("out")
+        ))
         .suffix(".tmp")
         .tempfile_in(dir)
         .map_err(|e| StageError::file(path, format!("cannot create a temporary file: {e}")))?;
     {
         let mut w = BufWriter::new(tmp.as_file_mut());
-        write(&mut w).and_then(|_| w.flush()).map_err(|e| StageError::file(path, format!("write failed: {e}")))?;
+        write(&mut w)
+            .and_then(|_| w.flush())
+            .map_err(|e| StageError::file(path, format!("write failed: {e}")))?;
     }
-    tmp.as_file().sync_all().map_err(|e| StageError::file(path, format!("sync failed: {e}")))?;
-    tmp.persist(path).map_err(|e| StageError::file(path, format!("cannot rename into place: {}", e.error)))?;
+    tmp.as_file()
+        .sync_all()
+        .map_err(|e| StageError::file(path, format!("sync failed: {e}")))?;
+    tmp.persist(path)
+        .map_err(|e| StageError::file(path, format!("cannot rename into place: {}", e.error)))?;
     Ok(())
 }
 
@@ -50,7 +59,11 @@ mod tests {
         });
         assert!(r.is_err());
         assert!(!p.exists());
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "temporary file removed");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "temporary file removed"
+        );
         write_bytes_atomic(&p, b"whole").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"whole");
     }

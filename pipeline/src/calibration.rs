@@ -79,14 +79,18 @@ impl Calibration {
 
     /// The origin o2 of W written in R.
     pub fn origin_in_rotation(&self) -> Vector3<f64> {
-        self.rotation_from_world().fixed_view::<3, 1>(0, 3).into_owned()
+        self.rotation_from_world()
+            .fixed_view::<3, 1>(0, 3)
+            .into_owned()
     }
 
     /// Reads a calibration file (YAML or JSON), checks that both matrices are rigid motions
     /// and inverse to each other.
     pub fn load(path: &Path) -> Result<Self, StageError> {
-        let text = std::fs::read_to_string(path).map_err(|e| StageError::file(path, format!("cannot read calibration: {e}")))?;
-        let cal: Calibration = serde_yaml_ng::from_str(&text).map_err(|e| StageError::file(path, format!("not a calibration file: {e}")))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| StageError::file(path, format!("cannot read calibration: {e}")))?;
+        let cal: Calibration = serde_yaml_ng::from_str(&text)
+            .map_err(|e| StageError::file(path, format!("not a calibration file: {e}")))?;
         cal.check().map_err(|m| StageError::file(path, m))?;
         Ok(cal)
     }
@@ -99,10 +103,15 @@ impl Calibration {
         crate::geom::check_rigid(&r, 1e-6).map_err(|e| format!("rotation_from_world: {e}"))?;
         let err = (w * r - Matrix4::identity()).abs().max();
         if err > 1e-6 {
-            return Err(format!("world_from_rotation and rotation_from_world are not inverse (max error {err:.2e})"));
+            return Err(format!(
+                "world_from_rotation and rotation_from_world are not inverse (max error {err:.2e})"
+            ));
         }
         if !self.range_offset_m.is_finite() || self.range_offset_m.abs() > 1.0 {
-            return Err(format!("range_offset_m = {} is not a plausible range offset (|b| <= 1 m)", self.range_offset_m));
+            return Err(format!(
+                "range_offset_m = {} is not a plausible range offset (|b| <= 1 m)",
+                self.range_offset_m
+            ));
         }
         Ok(())
     }
@@ -110,7 +119,8 @@ impl Calibration {
     /// Writes the calibration as YAML, atomically.
     pub fn save(&self, path: &Path) -> Result<(), StageError> {
         let text = serde_yaml_ng::to_string(self).map_err(|e| StageError::file(path, e))?;
-        let text = format!("# bedscan calibration: p_W = world_from_rotation * p_R, metres\n{text}");
+        let text =
+            format!("# bedscan calibration: p_W = world_from_rotation * p_R, metres\n{text}");
         write_bytes_atomic(path, text.as_bytes())
     }
 }
@@ -121,7 +131,8 @@ mod tests {
 
     #[test]
     fn round_trip_and_refuses_non_rigid() {
-        let m = Matrix4::new_rotation(Vector3::new(0.0, 0.0, 0.3)) * Matrix4::new_translation(&Vector3::new(1.0, 2.0, 3.0));
+        let m = Matrix4::new_rotation(Vector3::new(0.0, 0.0, 0.3))
+            * Matrix4::new_translation(&Vector3::new(1.0, 2.0, 3.0));
         let cal = Calibration::from_world_from_rotation(m);
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("cal.yaml");

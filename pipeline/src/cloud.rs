@@ -78,7 +78,10 @@ pub struct PointCloud {
 impl PointCloud {
     /// A cloud with coordinates only.
     pub fn from_xyz(frame: Frame, x: Vec<f32>, y: Vec<f32>, z: Vec<f32>) -> Self {
-        assert!(x.len() == y.len() && y.len() == z.len(), "x, y, z lengths differ");
+        assert!(
+            x.len() == y.len() && y.len() == z.len(),
+            "x, y, z lengths differ"
+        );
         PointCloud {
             frame,
             x: x.into(),
@@ -129,7 +132,10 @@ impl PointCloud {
             ("intensity", self.intensity.as_ref().map(|c| c.len())),
             ("time_s", self.time_s.as_ref().map(|c| c.len())),
             ("alpha_deg", self.alpha_deg.as_ref().map(|c| c.len())),
-            ("beam_angle_deg", self.beam_angle_deg.as_ref().map(|c| c.len())),
+            (
+                "beam_angle_deg",
+                self.beam_angle_deg.as_ref().map(|c| c.len()),
+            ),
             ("range_m", self.range_m.as_ref().map(|c| c.len())),
             ("scan_index", self.scan_index.as_ref().map(|c| c.len())),
             ("beam_index", self.beam_index.as_ref().map(|c| c.len())),
@@ -157,35 +163,57 @@ impl PointCloud {
     /// The same cloud with new labels; every other column is shared.
     pub fn with_labels(&self, label: Vec<u8>) -> Self {
         assert_eq!(label.len(), self.len(), "one label per point");
-        PointCloud { label: Some(label.into()), ..self.clone() }
+        PointCloud {
+            label: Some(label.into()),
+            ..self.clone()
+        }
     }
 
     /// The same cloud with new plane ids; every other column is shared.
     pub fn with_plane_ids(&self, plane_id: Vec<u16>) -> Self {
         assert_eq!(plane_id.len(), self.len(), "one plane id per point");
-        PointCloud { plane_id: Some(plane_id.into()), ..self.clone() }
+        PointCloud {
+            plane_id: Some(plane_id.into()),
+            ..self.clone()
+        }
     }
 
     /// The same attributes with new coordinates in another frame.
     pub fn with_xyz(&self, frame: Frame, x: Vec<f32>, y: Vec<f32>, z: Vec<f32>) -> Self {
         assert!(x.len() == self.len() && y.len() == self.len() && z.len() == self.len());
-        PointCloud { frame, x: x.into(), y: y.into(), z: z.into(), ..self.clone() }
+        PointCloud {
+            frame,
+            x: x.into(),
+            y: y.into(),
+            z: z.into(),
+            ..self.clone()
+        }
     }
 
     /// The points whose `keep` flag is set, in order. Only present columns are gathered.
     pub fn filter(&self, keep: &[bool]) -> Self {
         assert_eq!(keep.len(), self.len(), "one flag per point");
-        let idx: Vec<u32> =
-            keep.iter().enumerate().filter(|(_, k)| **k).map(|(i, _)| i as u32).collect();
+        let idx: Vec<u32> = keep
+            .iter()
+            .enumerate()
+            .filter(|(_, k)| **k)
+            .map(|(i, _)| i as u32)
+            .collect();
         self.select(&idx)
     }
 
     /// The points at `indices` (in that order). Columns are gathered in parallel.
     pub fn select(&self, indices: &[u32]) -> Self {
         fn gather<T: Copy + Send + Sync>(c: &Column<T>, idx: &[u32]) -> Column<T> {
-            idx.par_iter().map(|&i| c[i as usize]).collect::<Vec<T>>().into()
+            idx.par_iter()
+                .map(|&i| c[i as usize])
+                .collect::<Vec<T>>()
+                .into()
         }
-        fn gather_opt<T: Copy + Send + Sync>(c: &Option<Column<T>>, idx: &[u32]) -> Option<Column<T>> {
+        fn gather_opt<T: Copy + Send + Sync>(
+            c: &Option<Column<T>>,
+            idx: &[u32],
+        ) -> Option<Column<T>> {
             c.as_ref().map(|c| gather(c, idx))
         }
         PointCloud {
@@ -212,8 +240,14 @@ impl PointCloud {
         }
         let mm = |c: &[f32]| {
             c.par_iter()
-                .fold(|| (f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
-                .reduce(|| (f32::INFINITY, f32::NEG_INFINITY), |a, b| (a.0.min(b.0), a.1.max(b.1)))
+                .fold(
+                    || (f32::INFINITY, f32::NEG_INFINITY),
+                    |(lo, hi), &v| (lo.min(v), hi.max(v)),
+                )
+                .reduce(
+                    || (f32::INFINITY, f32::NEG_INFINITY),
+                    |a, b| (a.0.min(b.0), a.1.max(b.1)),
+                )
         };
         let (x, y, z) = (mm(&self.x), mm(&self.y), mm(&self.z));
         Some((

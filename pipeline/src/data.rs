@@ -62,11 +62,17 @@ pub struct Ports {
 
 impl Ports {
     pub fn source(outputs: &[PortType]) -> Self {
-        Ports { inputs: vec![], outputs: outputs.to_vec() }
+        Ports {
+            inputs: vec![],
+            outputs: outputs.to_vec(),
+        }
     }
     pub fn new(inputs: &[(PortType, Need)], outputs: &[PortType]) -> Self {
         Ports {
-            inputs: inputs.iter().map(|&(ty, need)| InputPort { ty, need }).collect(),
+            inputs: inputs
+                .iter()
+                .map(|&(ty, need)| InputPort { ty, need })
+                .collect(),
             outputs: outputs.to_vec(),
         }
     }
@@ -86,7 +92,10 @@ pub struct Output {
 
 impl Output {
     pub fn cloud(cloud: PointCloud) -> Self {
-        Output { cloud: Some(Arc::new(cloud)), ..Default::default() }
+        Output {
+            cloud: Some(Arc::new(cloud)),
+            ..Default::default()
+        }
     }
     pub fn with_summary(mut self, summary: serde_json::Value) -> Self {
         self.summary = summary;
@@ -125,17 +134,23 @@ impl Input {
 
     /// An input made of one bundle (handy in tests).
     pub fn single(output: Output) -> Self {
-        Input { items: vec![("input".into(), Arc::new(output))] }
+        Input {
+            items: vec![("input".into(), Arc::new(output))],
+        }
     }
 
-    fn one<T>(&self, what: &str, get: impl Fn(&Output) -> Option<&Arc<T>>) -> Result<&Arc<T>, StageError> {
+    fn one<T>(
+        &self,
+        what: &str,
+        get: impl Fn(&Output) -> Option<&Arc<T>>,
+    ) -> Result<&Arc<T>, StageError> {
         let mut found = self.items.iter().filter_map(|(_, o)| get(o));
         match (found.next(), found.next()) {
             (Some(v), None) => Ok(v),
             (None, _) => Err(StageError::input(format!("no input provides a {what}"))),
-            (Some(_), Some(_)) => {
-                Err(StageError::input(format!("more than one input provides a {what}")))
-            }
+            (Some(_), Some(_)) => Err(StageError::input(format!(
+                "more than one input provides a {what}"
+            ))),
         }
     }
 
@@ -145,7 +160,9 @@ impl Input {
     }
     /// Every cloud, with the id of the stage that made it.
     pub fn clouds(&self) -> impl Iterator<Item = (&str, &Arc<PointCloud>)> {
-        self.items.iter().filter_map(|(id, o)| o.cloud.as_ref().map(|c| (id.as_str(), c)))
+        self.items
+            .iter()
+            .filter_map(|(id, o)| o.cloud.as_ref().map(|c| (id.as_str(), c)))
     }
     pub fn planes(&self) -> Result<&Arc<PlaneSet>, StageError> {
         self.one("plane set", |o| o.planes.as_ref())
@@ -163,6 +180,8 @@ impl Input {
         self.one("measurement", |o| o.measurement.as_ref())
     }
     pub fn measurements(&self) -> impl Iterator<Item = (&str, &Arc<Measurement>)> {
-        self.items.iter().filter_map(|(id, o)| o.measurement.as_ref().map(|m| (id.as_str(), m)))
+        self.items
+            .iter()
+            .filter_map(|(id, o)| o.measurement.as_ref().map(|m| (id.as_str(), m)))
     }
 }

@@ -21,13 +21,19 @@ pub enum StageError {
 
 impl StageError {
     pub fn param(param: impl Into<String>, message: impl Into<String>) -> Self {
-        StageError::Param { param: param.into(), message: message.into() }
+        StageError::Param {
+            param: param.into(),
+            message: message.into(),
+        }
     }
     pub fn input(message: impl Into<String>) -> Self {
         StageError::Input(message.into())
     }
     pub fn file(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Self {
-        StageError::File { path: path.into(), message: message.to_string() }
+        StageError::File {
+            path: path.into(),
+            message: message.to_string(),
+        }
     }
     pub fn failed(message: impl Into<String>) -> Self {
         StageError::Failed(message.into())

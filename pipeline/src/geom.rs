@@ -88,7 +88,11 @@ where
 }
 
 /// Plane from a centroid and a (population) covariance matrix.
-pub fn fit_from_moments(centroid: Vector3<f64>, cov: Matrix3<f64>, count: usize) -> Option<PlaneFit> {
+pub fn fit_from_moments(
+    centroid: Vector3<f64>,
+    cov: Matrix3<f64>,
+    count: usize,
+) -> Option<PlaneFit> {
     let eig = SymmetricEigen::new(cov);
     let mut order = [0usize, 1, 2];
     order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
@@ -131,7 +135,8 @@ pub fn intersect_three_planes(
     if !det.is_finite() || det.abs() < min_abs_det {
         return None;
     }
-    m.try_inverse().map(|inv| inv * Vector3::new(offsets[0], offsets[1], offsets[2]))
+    m.try_inverse()
+        .map(|inv| inv * Vector3::new(offsets[0], offsets[1], offsets[2]))
 }
 
 /// Checks that `m` is a rigid motion: orthonormal rotation (max |R^T R - I| <= tol),
@@ -142,7 +147,11 @@ pub fn check_rigid(m: &Matrix4<f64>, tol: f64) -> Result<(), String> {
         return Err("the matrix has a non-finite element".into());
     }
     let last = m.row(3);
-    if (last[0].abs() > tol) || (last[1].abs() > tol) || (last[2].abs() > tol) || ((last[3] - 1.0).abs() > tol) {
+    if (last[0].abs() > tol)
+        || (last[1].abs() > tol)
+        || (last[2].abs() > tol)
+        || ((last[3] - 1.0).abs() > tol)
+    {
         return Err(format!(
             "the last row is [{:.6}, {:.6}, {:.6}, {:.6}], not [0, 0, 0, 1]",
             last[0], last[1], last[2], last[3]
@@ -155,7 +164,9 @@ pub fn check_rigid(m: &Matrix4<f64>, tol: f64) -> Result<(), String> {
     }
     let det = r.determinant();
     if (det - 1.0).abs() > tol {
-        return Err(format!("the rotation part has determinant {det:.6}, not +1 (a reflection?)"));
+        return Err(format!(
+            "the rotation part has determinant {det:.6}, not +1 (a reflection?)"
+        ));
     }
     Ok(())
 }
@@ -167,7 +178,10 @@ mod tests {
     #[test]
     fn fit_recovers_a_tilted_plane_far_from_origin() {
         let n = Vector3::new(0.1, -0.2, 1.0).normalize();
-        let (u, v) = (n.cross(&Vector3::x()).normalize(), n.cross(&n.cross(&Vector3::x())).normalize());
+        let (u, v) = (
+            n.cross(&Vector3::x()).normalize(),
+            n.cross(&n.cross(&Vector3::x())).normalize(),
+        );
         let origin = Vector3::new(1000.0, -2000.0, 50.0);
         let pts: Vec<_> = (0..100)
             .map(|i| origin + u * (i % 10) as f64 + v * (i / 10) as f64)
@@ -187,10 +201,17 @@ mod tests {
 
     #[test]
     fn three_plane_intersection_and_parallel_refusal() {
-        let p = intersect_three_planes([Vector3::x(), Vector3::y(), Vector3::z()], [1.0, 2.0, 3.0], 0.1).unwrap();
+        let p = intersect_three_planes(
+            [Vector3::x(), Vector3::y(), Vector3::z()],
+            [1.0, 2.0, 3.0],
+            0.1,
+        )
+        .unwrap();
         assert!((p - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-12);
         let nearly = Vector3::new(1.0, 1e-4, 0.0).normalize();
-        assert!(intersect_three_planes([Vector3::x(), nearly, Vector3::z()], [0.0; 3], 0.01).is_none());
+        assert!(
+            intersect_three_planes([Vector3::x(), nearly, Vector3::z()], [0.0; 3], 0.01).is_none()
+        );
     }
 
     #[test]

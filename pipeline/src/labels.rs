@@ -39,5 +39,8 @@ pub const BED_LABELS: &[(u8, &str)] = &[
 
 /// The name of a label, or `None` for a code outside the label set.
 pub fn name(label: u8) -> Option<&'static str> {
-    BED_LABELS.iter().find(|(code, _)| *code == label).map(|(_, n)| *n)
+    BED_LABELS
+        .iter()
+        .find(|(code, _)| *code == label)
+        .map(|(_, n)| *n)
 }

@@ -83,7 +83,9 @@ impl Registry {
 
     /// Registers stage type `S`. Panics on a duplicate name (a programming error).
     pub fn register<S: Stage>(&mut self) -> &mut Self {
-        let prev = self.types.insert(S::TYPE, Arc::new(TypeOf::<S>(std::marker::PhantomData)));
+        let prev = self
+            .types
+            .insert(S::TYPE, Arc::new(TypeOf::<S>(std::marker::PhantomData)));
         assert!(prev.is_none(), "stage type `{}` registered twice", S::TYPE);
         self
     }

@@ -4,9 +4,11 @@
 
 use bedscan_pipeline::Registry;
 
+pub mod sor;
+
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
-    let _ = registry;
+    registry.register::<sor::Sor>();
 }
 
 /// A registry with every built-in stage.

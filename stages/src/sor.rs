@@ -1,0 +1,748 @@
+//! `sor`: statistical outlier removal with the semantics of PCL's
+//! `StatisticalOutlierRemoval`.
+//!
+//! For every point `i`, `mean_i` is the mean Euclidean distance to its `k` nearest neighbours,
+//! **not counting the point itself**. Over all points, `mu` is the mean of the `mean_i` and
+//! `sigma` their *sample* standard deviation (divisor n - 1). A point is an inlier iff
+//! `mean_i <= mu + std_ratio * sigma` (inclusive, as PCL).
+//!
+//! The same filter in other tools:
+//! - PCL: `setMeanK(k)`, `setStddevMulThresh(std_ratio)`: identical.
+//! - PDAL `filters.outlier` (statistical): `mean_k = k`, `multiplier = std_ratio`; PDAL keeps
+//!   `mean_i < threshold` (strict), which differs only for a point exactly on the threshold.
+//! - Open3D `remove_statistical_outlier`: `nb_neighbors = k + 1` (its neighbour list contains
+//!   the point itself at distance 0 and it divides by `nb_neighbors`, so its means are
+//!   `k / (k + 1)` of these; the scale cancels in the threshold), `std_ratio = std_ratio`.
+//! - CloudCompare `-SOR`: knn `k + 1`, but it uses the population standard deviation.
+//!
+//! **Exactness and ties.** Distances are computed in f64 from the stored f32 coordinates
+//! (`sqrt(dx² + dy² + dz²)`, summed over axes in x, y, z order); the kd-tree uses the same
+//! f64 arithmetic, so the neighbour distances equal a brute-force search bit for bit. When
+//! several candidates are at exactly the same distance from a point, which of them is "the
+//! k-th neighbour" is arbitrary, but the *multiset* of the k smallest distances is not, and the
+//! mean depends only on that multiset: the result is the brute-force result whatever the tie
+//! order. The k distances are summed in ascending order, then divided by k.
+//!
+//! **Duplicates.** Coordinates that are exactly equal (a scanner looking at itself, zero ranges
+//! mapped to the origin) are merged before the tree is built: the tree holds each position
+//! once with its multiplicity. A kd-tree bucket cannot be split between identical points, so
+//! without this a cloud with 10^5 copies of one point would scan one 10^5-point bucket per
+//! query (quadratic). A point with `m` copies has `m - 1` neighbours at distance 0, then the
+//! other positions with their multiplicities, which is exactly the brute-force multiset.
+//! Positions are also put in Morton (Z-curve) order, so consecutive queries touch the same
+//! tree leaves and stay in cache.
+
+use std::num::NonZeroUsize;
+
+use bedscan_pipeline::data::{Need, PortType};
+use bedscan_pipeline::{
+    labels, BuildContext, Input, Output, PointCloud, Ports, RunContext, Stage, StageError,
+};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// What to do with outliers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SorMode {
+    /// Drop outliers from the cloud.
+    #[default]
+    Remove,
+    /// Keep every point and set the label (classification) of outliers to 7, noise, as PDAL's
+    /// `filters.outlier` does. Other points keep their labels.
+    Label,
+}
+
+/// Options of the `sor` stage.
+#[derive(Clone, Debug, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SorConfig {
+    /// Neighbours per point, not counting the point itself (PCL `setMeanK`, PDAL `mean_k`;
+    /// Open3D's `nb_neighbors` is k + 1). At least 1.
+    #[serde(default = "default_k")]
+    pub k: usize,
+    /// A point is an outlier when its mean neighbour distance exceeds the mean over all points
+    /// by more than `std_ratio` sample standard deviations (PCL `setStddevMulThresh`, PDAL
+    /// `multiplier`, Open3D `std_ratio`).
+    #[serde(default = "default_std_ratio")]
+    pub std_ratio: f64,
+    /// `remove` (drop outliers) or `label` (keep them, classification 7 = noise).
+    #[serde(default)]
+    pub mode: SorMode,
+}
+
+// PDAL's defaults (mean_k 8, multiplier 2): a neutral choice, not tuned to any scene.
+fn default_k() -> usize {
+    8
+}
+fn default_std_ratio() -> f64 {
+    2.0
+}
+
+/// Parameters of [`statistical_outliers`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SorParams {
+    pub k: usize,
+    pub std_ratio: f64,
+}
+
+/// The outcome of [`statistical_outliers`].
+#[derive(Clone, Debug)]
+pub struct SorResult {
+    /// Mean distance of each point to its k nearest neighbours (metres).
+    pub mean_distance: Vec<f64>,
+    /// Inlier flag per point.
+    pub inlier: Vec<bool>,
+    /// Mean of `mean_distance`.
+    pub mean: f64,
+    /// Sample standard deviation of `mean_distance`.
+    pub std: f64,
+    /// `mean + std_ratio * std`: inlier iff `mean_distance <= threshold`.
+    pub threshold: f64,
+    /// Distinct positions (points minus exact duplicates).
+    pub unique_positions: usize,
+}
+
+impl SorResult {
+    pub fn inliers(&self) -> usize {
+        self.inlier.iter().filter(|&&k| k).count()
+    }
+}
+
+/// Distance between two stored points, the definition every SOR computation uses.
+#[inline(always)]
+pub fn distance(a: &[f32; 3], b: &[f32; 3]) -> f64 {
+    let dx = a[0] as f64 - b[0] as f64;
+    let dy = a[1] as f64 - b[1] as f64;
+    let dz = a[2] as f64 - b[2] as f64;
+    (dx * dx + dy * dy + dz * dz).sqrt()
+}
+
+/// Distinct positions of a cloud in Morton order, with multiplicities.
+struct UniquePositions {
+    points: Vec<[f32; 3]>,
+    /// Morton code of each position (ascending).
+    code: Vec<u64>,
+    multiplicity: Vec<u32>,
+    /// Index into `points` of each input point.
+    of_point: Vec<u32>,
+}
+
+/// Spreads the low 21 bits of `v` to every third bit.
+fn spread_bits_3(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | (x << 32)) & 0x1f00000000ffff;
+    x = (x | (x << 16)) & 0x1f0000ff0000ff;
+    x = (x | (x << 8)) & 0x100f00f00f00f00f;
+    x = (x | (x << 4)) & 0x10c30c30c30c30c3;
+    x = (x | (x << 2)) & 0x1249249249249249;
+    x
+}
+
+fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
+    let n = cloud.len();
+    if let Some(i) = (0..n).into_par_iter().find_first(|&i| {
+        !(cloud.x[i].is_finite() && cloud.y[i].is_finite() && cloud.z[i].is_finite())
+    }) {
+        return Err(StageError::input(format!(
+            "point {i} has a non-finite coordinate ({}, {}, {})",
+            cloud.x[i], cloud.y[i], cloud.z[i]
+        )));
+    }
+    let (lo, hi) = cloud.bounds().expect("non-empty cloud");
+    let extent = (hi - lo).max().max(f64::MIN_POSITIVE);
+    let scale = ((1u64 << 21) - 1) as f64 / extent;
+    // `+ 0.0` turns -0.0 into +0.0 so equal values have equal bits.
+    let bits = |v: f32| (v + 0.0).to_bits();
+    let mut keys: Vec<(u64, [u32; 3], u32)> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let q = |v: f32, lo: f64| (((v as f64 - lo) * scale) as u64).min((1 << 21) - 1);
+            let code = spread_bits_3(q(cloud.x[i], lo.x))
+                | (spread_bits_3(q(cloud.y[i], lo.y)) << 1)
+                | (spread_bits_3(q(cloud.z[i], lo.z)) << 2);
+            (
+                code,
+                [bits(cloud.x[i]), bits(cloud.y[i]), bits(cloud.z[i])],
+                i as u32,
+            )
+        })
+        .collect();
+    // The full key (code, exact bits) makes identical points adjacent.
+    keys.par_sort_unstable_by_key(|&(code, b, _)| (code, b));
+    let mut points = Vec::with_capacity(n);
+    let mut codes = Vec::with_capacity(n);
+    let mut multiplicity: Vec<u32> = Vec::with_capacity(n);
+    let mut of_point = vec![0u32; n];
+    let mut prev: Option<(u64, [u32; 3])> = None;
+    for &(code, b, i) in &keys {
+        if prev != Some((code, b)) {
+            points.push([
+                f32::from_bits(b[0]),
+                f32::from_bits(b[1]),
+                f32::from_bits(b[2]),
+            ]);
+            codes.push(code);
+            multiplicity.push(0);
+            prev = Some((code, b));
+        }
+        *multiplicity.last_mut().expect("pushed above") += 1;
+        of_point[i as usize] = (points.len() - 1) as u32;
+    }
+    Ok(UniquePositions {
+        points,
+        code: codes,
+        multiplicity,
+        of_point,
+    })
+}
+
+/// Most positions answered from one candidate set (an implicit octree leaf).
+const MAX_BLOCK: usize = 64;
+
+/// Reusable buffers of one worker.
+struct Scratch {
+    query: kiddo::QueryScratch<kiddo::Eytzinger, f64, 3>,
+    /// Candidate coordinates of the current block (structure of arrays) and positions.
+    cand: [Vec<f32>; 3],
+    cand_item: Vec<u32>,
+    /// f32 squared distances from one point to every candidate (a vectorisable prefilter).
+    coarse: Vec<f32>,
+    /// (squared distance, position) of the candidates close enough to one point.
+    near: Vec<(f64, u32)>,
+}
+
+#[inline(always)]
+fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f64 {
+    let dx = a[0] as f64 - b[0] as f64;
+    let dy = a[1] as f64 - b[1] as f64;
+    let dz = a[2] as f64 - b[2] as f64;
+    dx * dx + dy * dy + dz * dz
+}
+
+/// Splits the Morton-sorted positions into the leaves of the implicit octree: maximal runs
+/// that share a code prefix and hold at most `MAX_BLOCK` positions (cells are compact).
+fn octree_blocks(code: &[u64], offset: usize, shift: u32, out: &mut Vec<(usize, usize)>) {
+    if code.len() <= MAX_BLOCK || shift == 0 {
+        // At shift 0 the run is one quantisation cell: any split of it is still a valid block.
+        for (i, part) in code.chunks(MAX_BLOCK).enumerate() {
+            let start = offset + i * MAX_BLOCK;
+            out.push((start, start + part.len()));
+        }
+        return;
+    }
+    let child_shift = shift - 3;
+    let mut lo = 0;
+    while lo < code.len() {
+        let child = code[lo] >> child_shift;
+        let hi = lo + code[lo..].partition_point(|&c| c >> child_shift == child);
+        octree_blocks(&code[lo..hi], offset + lo, child_shift, out);
+        lo = hi;
+    }
+}
+
+/// Mean neighbour distance of the positions `start..end` (one octree leaf). With `c` the
+/// centre of the leaf, `rho` its radius and `r` the distance from `c` to its `query_len`-th
+/// nearest position, every point `p` of the leaf has `query_len` positions within
+/// `r + |p - c| <= r + rho`, so its `query_len` nearest all lie within `r + 2 rho` of `c`
+/// (triangle inequality). One radius query at `c` thus gives a candidate set that holds the
+/// exact neighbours of every point in the leaf, and a brute-force selection among the
+/// candidates is exact. Two tree descents per leaf instead of one per point.
+fn block_means(
+    tree: &ImmutableKdTree<f32, 3>,
+    unique: &UniquePositions,
+    (start, end): (usize, usize),
+    scratch: &mut Scratch,
+    query_len: usize,
+    k: usize,
+) -> impl Iterator<Item = f64> {
+    let points = &unique.points;
+    let block = &points[start..end];
+    let (mut lo, mut hi) = (block[0], block[0]);
+    for p in block {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let centre = [
+        0.5 * (lo[0] + hi[0]),
+        0.5 * (lo[1] + hi[1]),
+        0.5 * (lo[2] + hi[2]),
+    ];
+    let rho = block
+        .iter()
+        .map(|p| squared_distance(&centre, p))
+        .fold(0.0, f64::max)
+        .sqrt();
+    let query_len = NonZeroUsize::new(query_len).expect("query_len >= 1");
+    let found = tree
+        .query(&centre)
+        .nearest_n::<SquaredEuclidean<f64>>(query_len)
+        .with_scratch(&mut scratch.query)
+        .execute();
+    let r = found.last().expect("non-empty tree").distance.sqrt();
+    // The margins cover rounding in the distances; a larger candidate set is still exact.
+    let radius = (r + 2.0 * rho) * (1.0 + 1e-6) + 1e-9;
+    let candidates = tree
+        .query(&centre)
+        .within::<SquaredEuclidean<f64>>(radius * radius)
+        .unsorted()
+        .with_scratch(&mut scratch.query)
+        .execute();
+    for axis in &mut scratch.cand {
+        axis.clear();
+    }
+    scratch.cand_item.clear();
+    for c in &candidates {
+        let q = &points[c.item as usize];
+        for a in 0..3 {
+            scratch.cand[a].push(q[a]);
+        }
+        scratch.cand_item.push(c.item);
+    }
+    let means: Vec<f64> = block
+        .iter()
+        .enumerate()
+        .map(|(offset, p)| {
+            // p's query_len nearest are within r + |p - c| of p (see above): skip the rest.
+            let bound = (r + squared_distance(&centre, p).sqrt()) * (1.0 + 1e-6) + 1e-9;
+            let bound2 = bound * bound;
+            // f32 distances first (vectorised); their relative error is far below the margin
+            // of the f32 bound, and the candidates that pass get the exact f64 distance.
+            let [cx, cy, cz] = &scratch.cand;
+            let (px, py, pz) = (p[0], p[1], p[2]);
+            scratch.coarse.clear();
+            scratch
+                .coarse
+                .extend(cx.iter().zip(cy).zip(cz).map(|((x, y), z)| {
+                    let (dx, dy, dz) = (px - x, py - y, pz - z);
+                    dx * dx + dy * dy + dz * dz
+                }));
+            let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
+            scratch.near.clear();
+            for (j, &d2) in scratch.coarse.iter().enumerate() {
+                if d2 <= coarse_bound2 {
+                    let q = [cx[j], cy[j], cz[j]];
+                    let exact = squared_distance(p, &q);
+                    if exact <= bound2 {
+                        scratch.near.push((exact, scratch.cand_item[j]));
+                    }
+                }
+            }
+            debug_assert!(scratch.near.len() >= query_len.get());
+            let near = &mut scratch.near;
+            if near.len() > query_len.get() {
+                near.select_nth_unstable_by(query_len.get() - 1, |a, b| a.0.total_cmp(&b.0));
+                near.truncate(query_len.get());
+            }
+            near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            mean_of_nearest(near, start + offset, &unique.multiplicity, k)
+        })
+        .collect();
+    means.into_iter()
+}
+
+/// Mean distance from position `u` to its `k` nearest neighbours, given the positions nearest
+/// to it (ascending, `u` itself among them) and the multiplicities.
+fn mean_of_nearest(nearest: &[(f64, u32)], u: usize, multiplicity: &[u32], k: usize) -> f64 {
+    let mut remaining = k;
+    // The other copies of this position are neighbours at distance 0.
+    remaining -= (multiplicity[u] as usize - 1).min(remaining);
+    let mut sum = 0.0f64;
+    for &(d2, v) in nearest {
+        if remaining == 0 {
+            break;
+        }
+        let v = v as usize;
+        if v == u {
+            continue;
+        }
+        let d = d2.sqrt();
+        // Add once per copy (not `take * d`) so the sum is the brute-force sum.
+        for _ in 0..(multiplicity[v] as usize).min(remaining) {
+            sum += d;
+            remaining -= 1;
+        }
+    }
+    debug_assert_eq!(remaining, 0);
+    sum / k as f64
+}
+
+/// Mean distance of every point to its `k` nearest neighbours, the point itself excluded.
+/// Errors when the cloud has `k` points or fewer, or a non-finite coordinate.
+pub fn mean_neighbour_distances(
+    cloud: &PointCloud,
+    k: usize,
+) -> Result<(Vec<f64>, usize), StageError> {
+    if k == 0 {
+        return Err(StageError::param("k", "must be at least 1"));
+    }
+    let n = cloud.len();
+    if n <= k {
+        return Err(StageError::input(format!(
+            "the cloud has {n} point(s); statistical outlier removal with k = {k} needs at least {}",
+            k + 1
+        )));
+    }
+    let unique = unique_positions(cloud)?;
+    let tree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice_parallel(&unique.points)
+        .map_err(|e| StageError::failed(format!("cannot build the kd-tree: {e}")))?;
+    // Self + k others always hold at least k neighbours, whatever the multiplicities.
+    let query_len = NonZeroUsize::new((k + 1).min(unique.points.len())).expect("non-empty");
+    let mut blocks = Vec::with_capacity(unique.points.len() / (MAX_BLOCK / 4) + 1);
+    octree_blocks(&unique.code, 0, 63, &mut blocks);
+    // Blocks are consecutive ranges in order, so the flattened results are per position.
+    let per_unique: Vec<f64> = blocks
+        .par_iter()
+        .map_init(
+            || Scratch {
+                query: tree.create_scratch::<SquaredEuclidean<f64>>(),
+                cand: [vec![], vec![], vec![]],
+                cand_item: vec![],
+                coarse: vec![],
+                near: vec![],
+            },
+            |scratch, &block| {
+                block_means(&tree, &unique, block, scratch, query_len.get(), k).collect::<Vec<_>>()
+            },
+        )
+        .flatten_iter()
+        .collect();
+    let mean = unique
+        .of_point
+        .par_iter()
+        .map(|&u| per_unique[u as usize])
+        .collect();
+    Ok((mean, unique.points.len()))
+}
+
+/// Mean and sample standard deviation, two passes in index order (deterministic).
+pub fn mean_and_sample_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, 0.0);
+    }
+    let ss: f64 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
+    (mean, (ss / (n - 1) as f64).sqrt())
+}
+
+/// Runs the filter (see the module docs for the exact semantics).
+pub fn statistical_outliers(
+    cloud: &PointCloud,
+    params: &SorParams,
+) -> Result<SorResult, StageError> {
+    if !params.std_ratio.is_finite() {
+        return Err(StageError::param("std_ratio", "must be a finite number"));
+    }
+    let (mean_distance, unique_positions) = mean_neighbour_distances(cloud, params.k)?;
+    let (mean, std) = mean_and_sample_std(&mean_distance);
+    let threshold = mean + params.std_ratio * std;
+    let inlier = mean_distance.par_iter().map(|&d| d <= threshold).collect();
+    Ok(SorResult {
+        mean_distance,
+        inlier,
+        mean,
+        std,
+        threshold,
+        unique_positions,
+    })
+}
+
+/// The `sor` stage.
+pub struct Sor {
+    params: SorParams,
+    mode: SorMode,
+}
+
+impl Stage for Sor {
+    type Config = SorConfig;
+    const TYPE: &'static str = "sor";
+    const SUMMARY: &'static str =
+        "Statistical outlier removal (PCL semantics: k neighbours without the point, sample std)";
+
+    fn new(config: SorConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
+        if config.k == 0 {
+            return Err(StageError::param("k", "must be at least 1"));
+        }
+        if !config.std_ratio.is_finite() {
+            return Err(StageError::param("std_ratio", "must be a finite number"));
+        }
+        Ok(Sor {
+            params: SorParams {
+                k: config.k,
+                std_ratio: config.std_ratio,
+            },
+            mode: config.mode,
+        })
+    }
+
+    fn ports(&self) -> Ports {
+        Ports::new(&[(PortType::Cloud, Need::One)], &[PortType::Cloud])
+    }
+
+    fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
+        let cloud = input.cloud()?;
+        let result = statistical_outliers(cloud, &self.params)?;
+        let kept = result.inliers();
+        let out = match self.mode {
+            SorMode::Remove => cloud.filter(&result.inlier),
+            SorMode::Label => {
+                let old = cloud.labels_or_default();
+                let label = result
+                    .inlier
+                    .par_iter()
+                    .zip(old.par_iter())
+                    .map(|(&inlier, &l)| if inlier { l } else { labels::NOISE })
+                    .collect();
+                cloud.with_labels(label)
+            }
+        };
+        Ok(Output::cloud(out).with_summary(json!({
+            "points_in": cloud.len(),
+            "inliers": kept,
+            "outliers": cloud.len() - kept,
+            "mode": self.mode,
+            "k": self.params.k,
+            "std_ratio": self.params.std_ratio,
+            "mean_distance_m": result.mean,
+            "std_distance_m": result.std,
+            "threshold_m": result.threshold,
+            "unique_positions": result.unique_positions,
+        })))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bedscan_pipeline::Frame;
+
+    /// A small deterministic generator (tests only need reproducible numbers).
+    struct SplitMix(u64);
+    impl SplitMix {
+        fn next(&mut self) -> u64 {
+            self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+            z ^ (z >> 31)
+        }
+        fn unit(&mut self) -> f32 {
+            (self.next() >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    /// Brute force, written from the definition: all distances, sorted, k smallest after
+    /// removing one zero for the point itself.
+    fn brute_force(pts: &[[f32; 3]], k: usize, std_ratio: f64) -> (Vec<f64>, Vec<bool>) {
+        let means: Vec<f64> = (0..pts.len())
+            .map(|i| {
+                let mut d: Vec<f64> = (0..pts.len())
+                    .filter(|&j| j != i)
+                    .map(|j| distance(&pts[i], &pts[j]))
+                    .collect();
+                d.sort_by(f64::total_cmp);
+                let mut sum = 0.0;
+                for v in &d[..k] {
+                    sum += v;
+                }
+                sum / k as f64
+            })
+            .collect();
+        let n = means.len() as f64;
+        let mu = means.iter().sum::<f64>() / n;
+        let sd = (means.iter().map(|m| (m - mu) * (m - mu)).sum::<f64>() / (n - 1.0)).sqrt();
+        let keep = means.iter().map(|&m| m <= mu + std_ratio * sd).collect();
+        (means, keep)
+    }
+
+    fn cloud_of(pts: &[[f32; 3]]) -> PointCloud {
+        PointCloud::from_xyz(
+            Frame::Unknown,
+            pts.iter().map(|p| p[0]).collect(),
+            pts.iter().map(|p| p[1]).collect(),
+            pts.iter().map(|p| p[2]).collect(),
+        )
+    }
+
+    #[test]
+    fn equals_brute_force_on_random_clouds() {
+        for (seed, n, k, ratio) in [
+            (1u64, 600, 8, 1.0),
+            (2, 900, 16, 0.5),
+            (3, 400, 1, 2.0),
+            (4, 1500, 30, 1.0),
+        ] {
+            let mut rng = SplitMix(seed);
+            // A dense blob plus sparse noise so there are real outliers.
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|i| {
+                    let s = if i % 10 == 0 { 20.0 } else { 2.0 };
+                    [
+                        rng.unit() * s - 7.0,
+                        rng.unit() * s + 3.0,
+                        rng.unit() * s * 0.5,
+                    ]
+                })
+                .collect();
+            let (want_mean, want_keep) = brute_force(&pts, k, ratio);
+            let got = statistical_outliers(
+                &cloud_of(&pts),
+                &SorParams {
+                    k,
+                    std_ratio: ratio,
+                },
+            )
+            .unwrap();
+            assert_eq!(
+                got.mean_distance, want_mean,
+                "seed {seed}: mean distances bit for bit"
+            );
+            assert_eq!(got.inlier, want_keep, "seed {seed}");
+            assert!(got.inliers() < n, "seed {seed}: some outliers");
+        }
+    }
+
+    #[test]
+    fn duplicates_and_grid_ties_give_the_pcl_inlier_set() {
+        // A 0.1 m grid (many exactly tied distances), 300 copies of the origin, 40 copies of
+        // one far point, a pair of duplicates and -0.0 next to +0.0.
+        let mut pts = vec![];
+        for i in 0..12 {
+            for j in 0..12 {
+                pts.push([i as f32 * 0.1, j as f32 * 0.1, 0.0]);
+            }
+        }
+        pts.extend(std::iter::repeat_n([0.0f32, 0.0, 0.0], 300));
+        pts.extend(std::iter::repeat_n([5.0f32, 5.0, 5.0], 40));
+        pts.push([-0.0, 0.0, -0.0]);
+        pts.extend([[0.55f32, 0.55, 0.3], [0.55, 0.55, 0.3], [3.0, -2.0, 1.0]]);
+        for (k, ratio) in [(4, 1.0), (16, 0.2), (50, 1.0), (345, 0.0)] {
+            let (want_mean, want_keep) = brute_force(&pts, k, ratio);
+            let got = statistical_outliers(
+                &cloud_of(&pts),
+                &SorParams {
+                    k,
+                    std_ratio: ratio,
+                },
+            )
+            .unwrap();
+            assert_eq!(got.mean_distance, want_mean, "k {k}");
+            assert_eq!(got.inlier, want_keep, "k {k}");
+            // The grid holds the origin already; the copies, -0.0 and the pair merge.
+            assert_eq!(
+                got.unique_positions,
+                144 + 1 + 1 + 1,
+                "grid, far point, pair, lone point"
+            );
+        }
+        // k = 4: each origin copy has 300 zero-distance neighbours.
+        let got = statistical_outliers(
+            &cloud_of(&pts),
+            &SorParams {
+                k: 4,
+                std_ratio: 1.0,
+            },
+        )
+        .unwrap();
+        assert_eq!(got.mean_distance[150], 0.0);
+    }
+
+    #[test]
+    fn many_identical_points_are_not_quadratic() {
+        // 200k copies of one point plus a little structure: with one bucket per position this
+        // is linear; scanning a 200k-point bucket per query would take minutes in debug.
+        let mut pts: Vec<[f32; 3]> = vec![[1.0, 2.0, 3.0]; 200_000];
+        pts.extend((0..1000).map(|i| [i as f32 * 0.01, 0.0, 0.0]));
+        let got = statistical_outliers(
+            &cloud_of(&pts),
+            &SorParams {
+                k: 8,
+                std_ratio: 1.0,
+            },
+        )
+        .unwrap();
+        assert_eq!(got.unique_positions, 1001);
+        assert!(got.mean_distance[..200_000].iter().all(|&d| d == 0.0));
+        // Line points: 8 neighbours at 0.01..0.04 m on both sides, or one-sided at the ends.
+        assert!((got.mean_distance[200_500] - 0.025).abs() < 1e-6);
+    }
+
+    #[test]
+    fn too_few_points_and_bad_coordinates_are_errors() {
+        let pts = vec![[0.0f32, 0.0, 0.0]; 4];
+        let e = statistical_outliers(
+            &cloud_of(&pts),
+            &SorParams {
+                k: 4,
+                std_ratio: 1.0,
+            },
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("needs at least 5"), "{e}");
+        let mut pts = vec![[0.0f32, 0.0, 0.0]; 10];
+        pts[7][1] = f32::NAN;
+        let e = statistical_outliers(
+            &cloud_of(&pts),
+            &SorParams {
+                k: 2,
+                std_ratio: 1.0,
+            },
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("point 7"), "{e}");
+        assert!(Sor::new(
+            SorConfig {
+                k: 0,
+                std_ratio: 1.0,
+                mode: SorMode::Remove
+            },
+            &BuildContext::default()
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn label_mode_marks_noise_and_keeps_other_labels() {
+        let mut pts: Vec<[f32; 3]> = (0..100)
+            .map(|i| [(i % 10) as f32 * 0.1, (i / 10) as f32 * 0.1, 0.0])
+            .collect();
+        pts.push([50.0, 50.0, 50.0]);
+        let cloud = cloud_of(&pts).with_labels(vec![2; 101]);
+        let stage = Sor::new(
+            serde_json::from_value(json!({"k": 4, "std_ratio": 1.0, "mode": "label"})).unwrap(),
+            &BuildContext::default(),
+        )
+        .unwrap();
+        let out = stage
+            .run(
+                &Input::single(Output::cloud(cloud.clone())),
+                &RunContext::default(),
+            )
+            .unwrap();
+        let c = out.cloud.unwrap();
+        assert_eq!(c.len(), 101);
+        let l = c.label.as_ref().unwrap();
+        assert_eq!(l[100], labels::NOISE);
+        assert!(l[..100].iter().all(|&v| v == 2));
+        let stage = Sor::new(
+            serde_json::from_value(json!({"k": 4, "std_ratio": 1.0})).unwrap(),
+            &BuildContext::default(),
+        )
+        .unwrap();
+        let out = stage
+            .run(&Input::single(Output::cloud(cloud)), &RunContext::default())
+            .unwrap();
+        assert_eq!(out.cloud.unwrap().len(), 100);
+        assert_eq!(out.summary["outliers"], 1);
+        assert!(
+            serde_json::from_value::<SorConfig>(json!({"k": 4, "mean_k": 3})).is_err(),
+            "unknown option"
+        );
+    }
+}
