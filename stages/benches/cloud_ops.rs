@@ -12,7 +12,7 @@
 use std::time::Instant;
 
 use bedscan_pipeline::{Frame, PointCloud};
-use bedscan_stages::sor;
+use bedscan_stages::{crop, ransac_planes, sor};
 
 fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name)
@@ -89,4 +89,64 @@ fn main() {
         "sor k={k} std={std_ratio}\t{med:.3}\t{min:.3}\t{}\t{}\tthreshold {:.6} m, {} unique positions; removed {removed_truth} of {truth_out} true outliers",
         cloud.len(), res.inliers(), res.threshold, res.unique_positions
     );
+
+    let (thr, iterations): (f64, usize) = (env("PLANE_THR", 0.02), env("PLANE_IT", 1000));
+    for confidence in [1.0, 0.99] {
+        let params = ransac_planes::RansacParams {
+            max_iterations: iterations,
+            confidence,
+            ..ransac_planes::RansacParams::new(thr)
+        };
+        let (med, min, found) = time(reps, || {
+            ransac_planes::extract(cloud, &params).expect("ransac")
+        });
+        let plane = &found.planes.planes[0];
+        let truth_ground = loaded.truth_label.iter().filter(|&&l| l == 0).count();
+        let ground_in = found
+            .plane_id
+            .iter()
+            .zip(&loaded.truth_label)
+            .filter(|(&id, &l)| id == 1 && l == 0)
+            .count();
+        let n = plane.normal;
+        println!(
+            "plane thr={thr} it={iterations} confidence={confidence}\t{med:.3}\t{min:.3}\t{}\t{}\t{} iterations; model [{:.6}, {:.6}, {:.6}, {:.6}], rms {:.4} m; {ground_in} of {truth_ground} ground points",
+            cloud.len(), plane.inliers, found.searches[0].iterations, n.x, n.y, n.z, -plane.offset, plane.rms_m
+        );
+    }
+
+    // The peers' crop box: make_cloud.py's truth sidecar, or CROP_BOX="x0 y0 z0 x1 y1 z1".
+    let region = std::env::var("CROP_BOX")
+        .ok()
+        .map(|b| {
+            b.split_whitespace()
+                .map(|v| v.parse::<f64>().expect("CROP_BOX"))
+                .collect::<Vec<_>>()
+        })
+        .or_else(|| {
+            let truth: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(format!("{path}.truth.json")).ok()?)
+                    .ok()?;
+            let v = |k: &str| {
+                truth[k]
+                    .as_array()
+                    .map(|a| a.iter().filter_map(|x| x.as_f64()).collect::<Vec<_>>())
+            };
+            Some([v("crop_box_min")?, v("crop_box_max")?].concat())
+        });
+    if let Some(b) = region.filter(|b| b.len() == 6) {
+        let region = crop::CropBox::Aligned {
+            min: [b[0], b[1], b[2]].into(),
+            max: [b[3], b[4], b[5]].into(),
+        };
+        let (med, min, out) = time(reps, || {
+            cloud.filter(&crop::crop_mask(cloud, &region, false))
+        });
+        println!(
+            "crop aabb inclusive\t{med:.3}\t{min:.3}\t{}\t{}\t{} (mask + gather of every column)",
+            cloud.len(),
+            out.len(),
+            region.describe()
+        );
+    }
 }

@@ -4,10 +4,14 @@
 
 use bedscan_pipeline::Registry;
 
+pub mod crop;
+pub mod ransac_planes;
 pub mod sor;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
+    registry.register::<crop::Crop>();
+    registry.register::<ransac_planes::RansacPlanes>();
     registry.register::<sor::Sor>();
 }
 
