@@ -5,14 +5,22 @@
 use bedscan_pipeline::Registry;
 
 pub mod crop;
+pub mod decode_sick;
+pub mod deskew;
+pub mod plugin;
 pub mod ransac_planes;
 pub mod sor;
+pub mod transform;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<crop::Crop>();
+    registry.register::<decode_sick::DecodeSick>();
+    registry.register::<deskew::Deskew>();
+    registry.register::<plugin::PluginStage>();
     registry.register::<ransac_planes::RansacPlanes>();
     registry.register::<sor::Sor>();
+    registry.register::<transform::Transform>();
 }
 
 /// A registry with every built-in stage.
