@@ -296,7 +296,7 @@ fn draw_hypothesis(
         let cross = u.cross(&v);
         let norm = cross.norm();
         // Collinear or coincident triples have no plane.
-        if !(norm > 1e-9 * u.norm() * v.norm()) || norm == 0.0 {
+        if norm <= 1e-9 * u.norm() * v.norm() || norm == 0.0 || !norm.is_finite() {
             continue;
         }
         let normal = cross / norm;

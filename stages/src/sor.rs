@@ -299,8 +299,8 @@ fn block_means(
     scratch.cand_item.clear();
     for c in &candidates {
         let q = &points[c.item as usize];
-        for a in 0..3 {
-            scratch.cand[a].push(q[a]);
+        for (axis, &v) in scratch.cand.iter_mut().zip(q) {
+            axis.push(v);
         }
         scratch.cand_item.push(c.item);
     }
