@@ -258,7 +258,8 @@ fn block_means(
     scratch: &mut Scratch,
     query_len: usize,
     k: usize,
-) -> impl Iterator<Item = f64> {
+    out: &mut Vec<f64>,
+) {
     let points = &unique.points;
     let block = &points[start..end];
     let (mut lo, mut hi) = (block[0], block[0]);
@@ -285,6 +286,20 @@ fn block_means(
         .with_scratch(&mut scratch.query)
         .execute();
     let r = found.last().expect("non-empty tree").distance.sqrt();
+    if end - start == 1 {
+        // A single position is its own centre: these are its nearest.
+        let near: Vec<(f64, u32)> = found.iter().map(|f| (f.distance, f.item)).collect();
+        out.push(mean_of_nearest(&near, start, &unique.multiplicity, k));
+        return;
+    }
+    if rho > r {
+        // A leaf spread wider than its neighbourhoods (sparse regions, outliers) would have
+        // a candidate set far larger than needed: halve it.
+        let mid = start + (end - start) / 2;
+        block_means(tree, unique, (start, mid), scratch, query_len.get(), k, out);
+        block_means(tree, unique, (mid, end), scratch, query_len.get(), k, out);
+        return;
+    }
     // The margins cover rounding in the distances; a larger candidate set is still exact.
     let radius = (r + 2.0 * rho) * (1.0 + 1e-6) + 1e-9;
     let candidates = tree
@@ -304,46 +319,41 @@ fn block_means(
         }
         scratch.cand_item.push(c.item);
     }
-    let means: Vec<f64> = block
-        .iter()
-        .enumerate()
-        .map(|(offset, p)| {
-            // p's query_len nearest are within r + |p - c| of p (see above): skip the rest.
-            let bound = (r + squared_distance(&centre, p).sqrt()) * (1.0 + 1e-6) + 1e-9;
-            let bound2 = bound * bound;
-            // f32 distances first (vectorised); their relative error is far below the margin
-            // of the f32 bound, and the candidates that pass get the exact f64 distance.
-            let [cx, cy, cz] = &scratch.cand;
-            let (px, py, pz) = (p[0], p[1], p[2]);
-            scratch.coarse.clear();
-            scratch
-                .coarse
-                .extend(cx.iter().zip(cy).zip(cz).map(|((x, y), z)| {
-                    let (dx, dy, dz) = (px - x, py - y, pz - z);
-                    dx * dx + dy * dy + dz * dz
-                }));
-            let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
-            scratch.near.clear();
-            for (j, &d2) in scratch.coarse.iter().enumerate() {
-                if d2 <= coarse_bound2 {
-                    let q = [cx[j], cy[j], cz[j]];
-                    let exact = squared_distance(p, &q);
-                    if exact <= bound2 {
-                        scratch.near.push((exact, scratch.cand_item[j]));
-                    }
+    out.extend(block.iter().enumerate().map(|(offset, p)| {
+        // p's query_len nearest are within r + |p - c| of p (see above): skip the rest.
+        let bound = (r + squared_distance(&centre, p).sqrt()) * (1.0 + 1e-6) + 1e-9;
+        let bound2 = bound * bound;
+        // f32 distances first (vectorised); their relative error is far below the margin
+        // of the f32 bound, and the candidates that pass get the exact f64 distance.
+        let [cx, cy, cz] = &scratch.cand;
+        let (px, py, pz) = (p[0], p[1], p[2]);
+        scratch.coarse.clear();
+        scratch
+            .coarse
+            .extend(cx.iter().zip(cy).zip(cz).map(|((x, y), z)| {
+                let (dx, dy, dz) = (px - x, py - y, pz - z);
+                dx * dx + dy * dy + dz * dz
+            }));
+        let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
+        scratch.near.clear();
+        for (j, &d2) in scratch.coarse.iter().enumerate() {
+            if d2 <= coarse_bound2 {
+                let q = [cx[j], cy[j], cz[j]];
+                let exact = squared_distance(p, &q);
+                if exact <= bound2 {
+                    scratch.near.push((exact, scratch.cand_item[j]));
                 }
             }
-            debug_assert!(scratch.near.len() >= query_len.get());
-            let near = &mut scratch.near;
-            if near.len() > query_len.get() {
-                near.select_nth_unstable_by(query_len.get() - 1, |a, b| a.0.total_cmp(&b.0));
-                near.truncate(query_len.get());
-            }
-            near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-            mean_of_nearest(near, start + offset, &unique.multiplicity, k)
-        })
-        .collect();
-    means.into_iter()
+        }
+        debug_assert!(scratch.near.len() >= query_len.get());
+        let near = &mut scratch.near;
+        if near.len() > query_len.get() {
+            near.select_nth_unstable_by(query_len.get() - 1, |a, b| a.0.total_cmp(&b.0));
+            near.truncate(query_len.get());
+        }
+        near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        mean_of_nearest(near, start + offset, &unique.multiplicity, k)
+    }));
 }
 
 /// Mean distance from position `u` to its `k` nearest neighbours, given the positions nearest
@@ -407,7 +417,9 @@ pub fn mean_neighbour_distances(
                 near: vec![],
             },
             |scratch, &block| {
-                block_means(&tree, &unique, block, scratch, query_len.get(), k).collect::<Vec<_>>()
+                let mut out = Vec::with_capacity(block.1 - block.0);
+                block_means(&tree, &unique, block, scratch, query_len.get(), k, &mut out);
+                out
             },
         )
         .flatten_iter()
