@@ -9,22 +9,28 @@ pub mod bed_fit;
 #[cfg(test)]
 pub(crate) mod bed_scene_test;
 pub mod calibrate_321;
+pub mod crop;
 pub mod decode_sick;
 pub mod deskew;
 pub mod plugin;
+pub mod ransac_planes;
 pub mod read_las;
 pub mod segment_bed;
+pub mod sor;
 pub mod transform;
 
 /// Registers every built-in stage (one line each, sorted by type name).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<bed_corners::BedCorners>();
     registry.register::<calibrate_321::Calibrate321>();
+    registry.register::<crop::Crop>();
     registry.register::<decode_sick::DecodeSick>();
     registry.register::<deskew::Deskew>();
     registry.register::<plugin::PluginStage>();
+    registry.register::<ransac_planes::RansacPlanes>();
     registry.register::<read_las::ReadLas>();
     registry.register::<segment_bed::SegmentBed>();
+    registry.register::<sor::Sor>();
     registry.register::<transform::Transform>();
 }
 
