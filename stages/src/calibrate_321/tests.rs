@@ -437,3 +437,127 @@ fn shipped_paper_pipeline_reproduces_section_4_1() {
         }
     }
 }
+
+/// End to end on the simulator (`bedscan-sim`): the paper's lab scene is simulated to a
+/// CoLa-B capture + encoder log, decoded and deskewed by the real stages, and the points get
+/// the plane of the nearest true plane within 40 mm of it (as a RANSAC would label them; the
+/// `ransac_planes` stage is another engineer's). Returns (rotation deg, origin mm, offset mm,
+/// reported origin sigma mm).
+fn simulated_errors(
+    mode: bedscan_sim::Mode,
+    seed: u64,
+    bias_m: f64,
+    rate_deg_s: f64,
+) -> (f64, f64, f64, f64) {
+    use crate::decode_sick::DecodeSick;
+    use crate::deskew::Deskew;
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../pipelines/scenes/paper-lab-calibration.yaml"
+    );
+    let mut scene = bedscan_sim::Scene::load(std::path::Path::new(path)).unwrap();
+    scene.sensor.mode = mode;
+    scene.seed = seed;
+    scene.range.bias_m = bias_m;
+    scene.range.dust_fraction = 0.01;
+    scene.platform.rate_deg_s = rate_deg_s;
+    let sim = bedscan_sim::simulate(&scene).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    sim.write_dir(dir.path()).unwrap();
+    let ctx = BuildContext::default();
+    let decode = DecodeSick::new(
+        serde_json::from_value(json!({ "file": dir.path().join("capture.cola") })).unwrap(),
+        &ctx,
+    )
+    .unwrap();
+    let decoded = decode
+        .run(&Input::default(), &RunContext::default())
+        .unwrap();
+    let deskew_options = json!({ "encoder_log": dir.path().join("encoder.csv"), "r_m": scene.sensor.r_m, "range_offset_m": 0.0 });
+    let deskew = Deskew::new(serde_json::from_value(deskew_options).unwrap(), &ctx).unwrap();
+    let cloud = deskew
+        .run(&Input::single(decoded), &RunContext::default())
+        .unwrap()
+        .cloud
+        .unwrap();
+    let target = sim.truth.calibration_target.clone().unwrap();
+    let planes: Vec<Plane> = target
+        .planes_r
+        .iter()
+        .map(|p| Plane {
+            normal: Vector3::from(p.normal),
+            offset: p.offset_m,
+        })
+        .collect();
+    let ids: Vec<u16> = (0..cloud.len())
+        .map(|i| {
+            let p = cloud.point(i);
+            let (k, d) = planes
+                .iter()
+                .enumerate()
+                .map(|(k, pl)| (k, pl.distance(&p).abs()))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .unwrap();
+            if d < 0.04 + bias_m {
+                k as u16 + 1
+            } else {
+                0
+            }
+        })
+        .collect();
+    let cal = run_cloud(&stage(json!({})), cloud.with_plane_ids(ids)).unwrap();
+    let truth = Generated {
+        cloud: PointCloud::from_points(Frame::Rotation, &[]),
+        rotation_from_world: bedscan_pipeline::calibration::from_rows(
+            &sim.truth.rotation_from_world,
+        ),
+        board_ids: [2, 3],
+    };
+    let (rot, origin, offset) = errors(&cal, &truth, bias_m);
+    (
+        rot,
+        origin,
+        offset,
+        cal.diagnostics["sigma"]["origin_total_mm"]
+            .as_f64()
+            .unwrap(),
+    )
+}
+
+#[test]
+fn simulated_paper_lab_sweep_meets_the_targets() {
+    let (rot, origin, offset, sigma) =
+        simulated_errors(bedscan_sim::Mode::Hz50Step05, 2019, 0.02, 12.0);
+    assert!(
+        rot <= 0.02 && origin <= 2.0 && offset <= 1.0,
+        "rotation {rot} deg, origin {origin} mm (sigma {sigma}), offset {offset} mm"
+    );
+}
+
+/// `cargo test -p bedscan-stages --release simulated_accuracy_sweep -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn simulated_accuracy_sweep() {
+    let mut worst = [0.0f64; 3];
+    for mode in [
+        bedscan_sim::Mode::Hz25Step025,
+        bedscan_sim::Mode::Hz50Step05,
+    ] {
+        for bias in [0.0, 0.02] {
+            for seed in 1..6 {
+                let (rot, origin, offset, sigma) = simulated_errors(mode, seed, bias, 12.0);
+                println!("sim {mode:?} bias {} mm seed {seed}: rotation {rot:.5} deg, origin {origin:.3} mm (sigma {sigma} mm), offset error {offset:.3} mm", bias * 1e3);
+                worst = [
+                    worst[0].max(rot),
+                    worst[1].max(origin),
+                    worst[2].max(offset),
+                ];
+            }
+        }
+    }
+    println!(
+        "sim worst: rotation {:.5} deg, origin {:.3} mm, offset {:.3} mm",
+        worst[0], worst[1], worst[2]
+    );
+    assert!(worst[0] <= 0.02 && worst[1] <= 2.0 && worst[2] <= 1.0);
+}
