@@ -22,8 +22,10 @@ use serde::Deserialize;
 use serde_json::json;
 
 use crate::bed_fit::{
-    fit_plane_model, median, top_edge, BoardGeometry, FitModel, RayPlane, TopEdge,
+    fit_plane_model, inner_edge, median, top_edge, BoardGeometry, FitModel, RayPlane,
+    StripGeometry, TopEdge,
 };
+use bedscan_pipeline::geom::fit_plane;
 
 /// How planes are fitted.
 #[derive(Clone, Copy, Debug, Deserialize, JsonSchema, PartialEq, Eq, Default)]
@@ -200,9 +202,19 @@ impl Stage for BedCorners {
     }
 }
 
-/// The five fitted surfaces and the figures they give.
+/// The five fitted surfaces. A wall whose inner face the sensor cannot see (the sensor is
+/// outside it, so only the board's top strip is labelled) has its plane through the strip's
+/// inner edge, perpendicular to the floor, and keeps the strip's plane and centroid for its
+/// height.
 struct Fitted {
     planes: Vec<RayPlane>,
+    strips: Vec<Option<(RayPlane, Vector3<f64>)>>,
+}
+
+impl Fitted {
+    fn hidden(&self) -> [bool; 5] {
+        std::array::from_fn(|k| self.strips[k].is_some())
+    }
 }
 
 fn orient_hint(k: usize, centre: &Vector3<f64>, pts: &[Vector3<f64>]) -> Vector3<f64> {
@@ -270,6 +282,7 @@ fn clean_groups(
     edges: &[TopEdge],
     min_points: usize,
     sensor: Option<Vector3<f64>>,
+    hidden: [bool; 5],
 ) -> Vec<Vec<Vector3<f64>>> {
     let on_plane = |p: &Vector3<f64>, plane: &RayPlane| -> Vector3<f64> {
         match sensor {
@@ -294,6 +307,10 @@ fn clean_groups(
         .par_iter()
         .enumerate()
         .map(|(k, g)| {
+            if hidden[k] {
+                // A top strip only: nothing of a neighbour is in it.
+                return g.clone();
+            }
             let kept: Vec<Vector3<f64>> = if k == FLOOR {
                 g.iter()
                     .filter(|p| {
@@ -336,6 +353,31 @@ fn clean_groups(
             }
         })
         .collect()
+}
+
+/// When the sensor is not on the bed's side of a wall's inner face, that face cannot be seen
+/// and the wall's label holds the board's top strip (and perhaps its outer face): returns the
+/// strip's points (the densest 1 cm height layer near the top), else `None`.
+fn top_strip_if_hidden(g: &[Vector3<f64>], centre: &Vector3<f64>, sensor: &Vector3<f64>) -> Option<Vec<Vector3<f64>>> {
+    let mean = g.iter().sum::<Vector3<f64>>() / g.len() as f64;
+    let outward = Vector3::new(mean.x - centre.x, mean.y - centre.y, 0.0).try_normalize(1e-9)?;
+    let mut across: Vec<f64> = g.iter().map(|p| outward.dot(p)).collect();
+    let inner = median(&mut across);
+    if outward.dot(sensor) < inner - 0.02 {
+        return None;
+    }
+    let zmax = g.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max);
+    let bins = 60;
+    let mut hist = vec![0usize; bins];
+    for p in g {
+        let b = ((zmax - p.z) / 0.01) as usize;
+        if b < bins {
+            hist[b] += 1;
+        }
+    }
+    let top = (0..bins).max_by_key(|&b| hist[b])?;
+    let z_strip = zmax - (top as f64 + 0.5) * 0.01;
+    Some(g.iter().filter(|p| (p.z - z_strip).abs() < 0.03).copied().collect())
 }
 
 impl BedCorners {
@@ -385,13 +427,13 @@ impl BedCorners {
         let mut pass = 0;
         let mut last_sizes = vec![];
         let (fitted, fig, edges) = loop {
-            let fitted = self.fit_all(&groups, model, &centre)?;
+            let fitted = self.fit_all(&groups, model, &centre, &every)?;
             let params: [(Vector3<f64>, f64); 5] =
                 std::array::from_fn(|k| (fitted.planes[k].normal, fitted.planes[k].offset));
             let fig = figures_from(&params).ok_or_else(|| {
                 StageError::failed("bed corners: the floor and wall planes do not intersect in four corners (walls near parallel?)")
             })?;
-            let edges = self.edges(&fitted.planes, &fig, &every, sensor)?;
+            let edges = self.edges(&fitted, &fig, &every, sensor)?;
             pass += 1;
             // The first planes can be far off (a grazing board with its top strip in the
             // label tilts by degrees), so the cleaning is repeated until it settles.
@@ -411,6 +453,7 @@ impl BedCorners {
                 &edges,
                 self.config.min_points,
                 beam_origin,
+                fitted.hidden(),
             );
         };
         let planes = &fitted.planes;
@@ -433,7 +476,7 @@ impl BedCorners {
         let height_sigma =
             ((std::f64::consts::FRAC_PI_2 * mean_sigma2 / 4.0) + floor.covariance[(2, 2)]).sqrt();
 
-        let sig = self.propagate(planes, model, &groups, &centre, range_offset_sigma)?;
+        let sig = self.propagate(planes, model, &groups, &centre, &every, range_offset_sigma)?;
         let mm = |i: usize| [fig[i] * 1000.0, fig[i + 1] * 1000.0, fig[i + 2] * 1000.0];
         let smm = |i: usize| [sig[i] * 1000.0, sig[i + 1] * 1000.0, sig[i + 2] * 1000.0];
         let figures = BedFigures {
@@ -494,6 +537,9 @@ impl BedCorners {
                 "surfaces": surfaces,
                 "wall_heights": wall_heights,
                 "range_offset_sigma_mm": range_offset_sigma * 1000.0,
+                // Walls whose inner face the sensor cannot see: measured at the inner edge of
+                // the board's top, assuming the board stands perpendicular to the floor.
+                "seen_from_above_only": SURFACES.iter().zip(fitted.hidden()).filter(|(_, h)| *h).map(|((_, n), _)| *n).collect::<Vec<_>>(),
             }),
         })
     }
@@ -501,15 +547,26 @@ impl BedCorners {
     /// The top edge of each wall (front, rear, left, right) from every beam near it.
     fn edges(
         &self,
-        planes: &[RayPlane],
+        fitted: &Fitted,
         fig: &[f64; 15],
         every: &[Vector3<f64>],
         sensor: Vector3<f64>,
     ) -> Result<Vec<TopEdge>, StageError> {
+        let planes = &fitted.planes;
         let [a, b, c, d] = corners(fig);
         [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)]
             .par_iter()
             .map(|&(k, p0, p1)| {
+                if let Some((strip, centroid)) = &fitted.strips[k] {
+                    // Seen from above only: the strip's height over the floor at its centre.
+                    let on_strip = centroid - strip.normal * strip.distance(centroid);
+                    let floor = &planes[FLOOR];
+                    return Ok(TopEdge {
+                        height_m: floor.distance(&on_strip),
+                        sigma_m: (strip.covariance[(2, 2)] + floor.covariance[(2, 2)]).sqrt(),
+                        beams: strip.used,
+                    });
+                }
                 let along = (p1 - p0).normalize();
                 let (s0, s1) = (along.dot(&p0), along.dot(&p1));
                 // The board's interior part: beams near a corner see two boards.
@@ -540,13 +597,22 @@ impl BedCorners {
         groups: &[Vec<Vector3<f64>>],
         model: FitModel,
         centre: &Vector3<f64>,
+        every: &[Vector3<f64>],
     ) -> Result<Fitted, StageError> {
         let c = &self.config;
-        let planes: Vec<Result<RayPlane, StageError>> = groups
+        let fits: Vec<Result<(RayPlane, Option<(RayPlane, Vector3<f64>)>), StageError>> = groups
             .par_iter()
             .enumerate()
             .map(|(k, g)| {
                 let name = SURFACES[k].1;
+                if let (true, FitModel::Rays { sensor }) = (k != FLOOR, model) {
+                    if let Some(strip) = top_strip_if_hidden(g, centre, &Vector3::from(sensor)) {
+                        let tls = fit_plane(strip.iter().copied()).ok_or_else(|| {
+                            StageError::failed(format!("{name}: its top strip does not define a plane"))
+                        })?;
+                        return self.fit_hidden_wall(k, &strip, &tls.eigenvectors[2], model, centre, every);
+                    }
+                }
                 let p = fit_plane_model(g, model, orient_hint(k, centre, g), c.trim_sigma)
                     .ok_or_else(|| StageError::failed(format!("{name}: its points do not define a plane")))?;
                 if p.spread_m[1] < c.min_spread_m {
@@ -558,12 +624,75 @@ impl BedCorners {
                 if p.used < c.min_points {
                     return Err(StageError::failed(format!("{name}: only {} points fit a plane (option min_points)", p.used)));
                 }
-                Ok(p)
+                Ok((p, None))
             })
             .collect();
-        Ok(Fitted {
-            planes: planes.into_iter().collect::<Result<_, _>>()?,
-        })
+        let (planes, strips) = fits.into_iter().collect::<Result<Vec<_>, _>>()?.into_iter().unzip();
+        Ok(Fitted { planes, strips })
+    }
+
+    /// A wall seen only from above (its label is a horizontal strip): the strip's plane, its
+    /// inner edge from the beams ([`inner_edge`]), and the wall plane through that edge,
+    /// perpendicular to the floor (an assumption this mode documents in the quality block).
+    fn fit_hidden_wall(
+        &self,
+        k: usize,
+        g: &[Vector3<f64>],
+        long_axis: &Vector3<f64>,
+        model: FitModel,
+        centre: &Vector3<f64>,
+        every: &[Vector3<f64>],
+    ) -> Result<(RayPlane, Option<(RayPlane, Vector3<f64>)>), StageError> {
+        let c = &self.config;
+        let name = SURFACES[k].1;
+        let FitModel::Rays { sensor } = model else {
+            return Err(StageError::failed(format!(
+                "{name}: only the board's top is seen (the sensor is outside its inner face); measuring it needs the beam model (fit: rays and the sensor position)"
+            )));
+        };
+        let strip = fit_plane_model(g, model, Vector3::z(), c.trim_sigma)
+            .ok_or_else(|| StageError::failed(format!("{name}: its top strip does not define a plane")))?;
+        if g.len() < c.min_points {
+            return Err(StageError::failed(format!("{name}: only {} points on its top (option min_points)", g.len())));
+        }
+        let along = Vector3::new(long_axis.x, long_axis.y, 0.0).normalize();
+        let mean = g.iter().sum::<Vector3<f64>>() / g.len() as f64;
+        let mut outward = along.cross(&Vector3::z()).normalize();
+        if outward.dot(&(mean - centre)) < 0.0 {
+            outward = -outward;
+        }
+        let mut across: Vec<f64> = g.iter().map(|p| outward.dot(p)).collect();
+        across.sort_by(f64::total_cmp);
+        let guess = across[across.len() / 50];
+        let mut s_along: Vec<f64> = g.iter().map(|p| along.dot(p)).collect();
+        s_along.sort_by(f64::total_cmp);
+        let (s0, s1) = (s_along[s_along.len() / 20], s_along[s_along.len() * 19 / 20]);
+        let geometry = StripGeometry {
+            sensor: Vector3::from(sensor),
+            strip_normal: strip.normal,
+            strip_offset: strip.offset,
+            outward,
+            along,
+            span: [s0, s1],
+            guess,
+            sigma_range_m: strip.sigma_range_m.max(0.002),
+        };
+        let (edge, edge_sigma) = inner_edge(every, &geometry)
+            .ok_or_else(|| StageError::failed(format!("{name}: too few beams reach its top strip to find its inner edge")))?;
+        // Orientation about the vertical from the strip's length: the edge's sigma over the
+        // strip's half length.
+        let yaw_sigma = edge_sigma / ((s1 - s0).max(0.1) / 2.0);
+        let wall = RayPlane {
+            normal: outward,
+            offset: edge,
+            tangent: [along, strip.normal],
+            covariance: nalgebra::Matrix3::from_diagonal(&Vector3::new(yaw_sigma * yaw_sigma, 0.0, edge_sigma * edge_sigma)),
+            used: g.len(),
+            sigma_range_m: strip.sigma_range_m,
+            rms_m: strip.rms_m,
+            spread_m: strip.spread_m,
+        };
+        Ok((wall, Some((strip, mean))))
     }
 
     /// 1-sigma of corners, length, width, omega: the five planes' covariances (independent
@@ -575,6 +704,7 @@ impl BedCorners {
         model: FitModel,
         groups: &[Vec<Vector3<f64>>],
         centre: &Vector3<f64>,
+        every: &[Vector3<f64>],
         range_offset_sigma: f64,
     ) -> Result<[f64; 15], StageError> {
         let base: [(Vector3<f64>, f64); 5] =
@@ -618,7 +748,11 @@ impl BedCorners {
                             .collect()
                     })
                     .collect();
-                let refit = self.fit_all(&shifted, model, centre)?;
+                let shifted_every: Vec<Vector3<f64>> = every
+                    .par_iter()
+                    .map(|p| p + (p - s).normalize() * range_offset_sigma)
+                    .collect();
+                let refit = self.fit_all(&shifted, model, centre, &shifted_every)?;
                 let p: [(Vector3<f64>, f64); 5] =
                     std::array::from_fn(|k| (refit.planes[k].normal, refit.planes[k].offset));
                 if let Some(f1) = figures_from(&p) {

@@ -391,6 +391,96 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
     })
 }
 
+/// What [`inner_edge`] needs to know about a board whose inner face the sensor cannot see.
+pub struct StripGeometry {
+    pub sensor: Vector3<f64>,
+    /// The board's top strip: unit normal up, `strip_normal . p = strip_offset`.
+    pub strip_normal: Vector3<f64>,
+    pub strip_offset: f64,
+    /// Horizontal unit vector across the board, pointing out of the bed.
+    pub outward: Vector3<f64>,
+    /// Unit direction along the board and the span (min, max) used along it.
+    pub along: Vector3<f64>,
+    pub span: [f64; 2],
+    /// Starting estimate of the inner edge (`outward . p`), metres.
+    pub guess: f64,
+    pub sigma_range_m: f64,
+}
+
+/// The inner edge of a board's top strip (`outward . p` of the edge, metres) and an
+/// approximate 1-sigma, when the sensor sits outside the board's inner face and sees only its
+/// top. Same principle as [`top_edge`]: each beam's direction is exact, so where it crosses
+/// the strip's plane is known without noise; for an edge at `X` a beam crossing at
+/// `outward . q >= X` must return the strip's range, one crossing inside the bed must pass
+/// it and return from further away. `X` minimises the truncated squared misfit over the beams
+/// within 10 cm of the starting estimate.
+pub fn inner_edge(points: &[Vector3<f64>], g: &StripGeometry) -> Option<(f64, f64)> {
+    struct Beam {
+        range: f64,
+        strip_range: f64,
+        across: f64,
+    }
+    let beams: Vec<Beam> = points
+        .par_iter()
+        .filter_map(|p| {
+            let v = p - g.sensor;
+            let range = v.norm();
+            let dir = v / range;
+            let cos = g.strip_normal.dot(&dir);
+            // Beams come down onto the strip.
+            if cos > -0.05 {
+                return None;
+            }
+            let strip_range = (g.strip_offset - g.strip_normal.dot(&g.sensor)) / cos;
+            let q = g.sensor + dir * strip_range;
+            let a = g.along.dot(&q);
+            let across = g.outward.dot(&q);
+            (strip_range > 0.0
+                && a >= g.span[0]
+                && a <= g.span[1]
+                && (across - g.guess).abs() < 0.1)
+                .then_some(Beam { range, strip_range, across })
+        })
+        .collect();
+    let cap = 3.0 * g.sigma_range_m;
+    let on_strip = beams.iter().filter(|b| (b.range - b.strip_range).abs() < cap).count();
+    if on_strip < 20 {
+        return None;
+    }
+    let cost = |x: f64| -> f64 {
+        beams
+            .iter()
+            .map(|b| {
+                // No outer limit: beams beyond the board's outer edge (its outer face, the
+                // ground) are on the same side of every candidate, so they add a constant.
+                if b.across >= x {
+                    let r = b.range - b.strip_range;
+                    (r * r).min(cap * cap)
+                } else if b.range > b.strip_range + cap {
+                    0.0
+                } else {
+                    cap * cap
+                }
+            })
+            .sum()
+    };
+    let search = |lo: f64, hi: f64, step: f64| -> f64 {
+        let n = ((hi - lo) / step).round() as usize;
+        (0..=n)
+            .into_par_iter()
+            .map(|i| lo + i as f64 * step)
+            .map(|x| (cost(x), x))
+            .reduce(|| (f64::INFINITY, 0.0), |a, b| if b.0 < a.0 { b } else { a })
+            .1
+    };
+    let coarse = search(g.guess - 0.08, g.guess + 0.08, 0.001);
+    let x = search(coarse - 0.0015, coarse + 0.0015, 0.0001);
+    // Approximate 1-sigma: the beams within 1 cm of the edge locate it to about their
+    // spacing across it each (a documented approximation).
+    let pinning = beams.iter().filter(|b| (b.across - x).abs() < 0.01).count().max(1);
+    Some((x, (0.02 / pinning as f64).max(0.0003)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

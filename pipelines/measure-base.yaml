@@ -1,0 +1,62 @@
+name: measure-base
+description: >
+  Measure a parked truck's bed from one sweep (issue 7): decode the capture, deskew every beam
+  with its own platform angle and the calibration's range offset, transform into the loading
+  frame W, keep the bay's parking region, drop outliers (dust), label the bed's surfaces and
+  measure corners A-D, length, width, height and omega with their 1-sigma. A truck type
+  extends this file (pipelines/trucks/*.yaml) with its size ranges, cab direction and repark
+  threshold. Defaults fit the bundled loading-bay scenes (pipelines/scenes/bay-*.yaml).
+params:
+  capture: data/truck.cola         # the truck sweep (capture file)
+  encoder: ""                      # encoder log CSV; empty when alpha comes from the telegrams
+  calibration: out/calibration.yaml  # written by pipelines/calibrate.yaml for this bay
+  region_min: [-1.0, -0.5, -0.5]   # parking region of the bay in W, metres (min corner)
+  region_max: [5.5, 15.5, 4.5]     # parking region of the bay in W, metres (max corner)
+  ticks_per_rev: 144000            # telegram encoder block: ticks per platform revolution
+  zero_ticks: 4294990000           # telegram encoder block: ticks at alpha = 0
+  rate_deg_s: null                 # constant platform rate, when there is no encoder
+  time_offset_s: 0.0               # stamp -> beam 0 offset
+  r_m: 0.0168                      # optical centre to rotation axis (paper: 16.8 mm)
+  cab_toward: "-y"                 # which way trucks face in this bay (or detect)
+stages:
+  decode:
+    type: decode_sick
+    file: ${capture}
+  deskew:
+    type: deskew
+    inputs: [decode]
+    encoder_log: ${encoder}
+    ticks_per_rev: ${ticks_per_rev}
+    zero_ticks: ${zero_ticks}
+    rate_deg_s: ${rate_deg_s}
+    time_offset_s: ${time_offset_s}
+    r_m: ${r_m}
+    calibration: ${calibration}    # subtracts the range offset the calibration estimated
+  transform:
+    type: transform
+    inputs: [deskew]
+    calibration: ${calibration}
+  crop:
+    type: crop
+    inputs: [transform]
+    min: ${region_min}
+    max: ${region_max}
+  sor:
+    type: sor
+    inputs: [crop]
+    mode: label                    # dust stays in the cloud as noise (label 7)
+  segment:
+    type: segment_bed
+    inputs: [sor]
+    region_min: ${region_min}
+    region_max: ${region_max}
+    cab_toward: ${cab_toward}
+  corners:
+    type: bed_corners
+    inputs: [segment]
+    calibration: ${calibration}    # the sensor position for the beam-model fits
+    # Wide defaults; every truck type narrows them (a wrong truck type is then an error).
+    length_mm: [1000, 15000]
+    width_mm: [1000, 3000]
+    height_mm: [100, 1500]
+    repark_omega_deg: 1.0
