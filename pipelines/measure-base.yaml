@@ -2,7 +2,7 @@ name: measure-base
 description: >
   Measure a parked truck's bed from one sweep (issue 7): decode the capture, deskew every beam
   with its own platform angle and the calibration's range offset, transform into the loading
-  frame W, keep the bay's parking region, drop outliers (dust), label the bed's surfaces and
+  frame W, label (inside the bay's parking region) the bed's surfaces and
   measure corners A-D, length, width, height and omega with their 1-sigma. A truck type
   extends this file (pipelines/trucks/*.yaml) with its size ranges, cab direction and repark
   threshold. Defaults fit the bundled loading-bay scenes (pipelines/scenes/bay-*.yaml).
@@ -36,18 +36,9 @@ stages:
     type: transform
     inputs: [deskew]
     calibration: ${calibration}
-  crop:
-    type: crop
-    inputs: [transform]
-    min: ${region_min}
-    max: ${region_max}
-  sor:
-    type: sor
-    inputs: [crop]
-    mode: label                    # dust stays in the cloud as noise (label 7)
   segment:
     type: segment_bed
-    inputs: [sor]
+    inputs: [transform]
     region_min: ${region_min}
     region_max: ${region_max}
     cab_toward: ${cab_toward}

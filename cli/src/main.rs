@@ -74,6 +74,7 @@ commands! {
     validate => Validate,
     graph => Graph,
     stages => Stages,
+    evaluate => Evaluate,
 }
 
 /// bedscan: measure a truck's cargo bed from one sweep of a rotating SICK LMS1xx.

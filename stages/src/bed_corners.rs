@@ -72,6 +72,14 @@ pub struct BedCornersConfig {
     /// Thickest board top considered by the top-edge estimate (metres).
     #[serde(default = "d_thickness")]
     pub board_thickness_max_m: f64,
+    /// A wall whose inner face the sensor sees from less than this far inside it (or not at
+    /// all) is measured at the inner edge of its top instead (metres, horizontal).
+    #[serde(default = "d_top_only")]
+    pub top_only_within_m: f64,
+}
+
+fn d_top_only() -> f64 {
+    0.5
 }
 
 fn positive(v: f64) -> bool {
@@ -356,14 +364,21 @@ fn clean_groups(
 }
 
 /// When the sensor is not on the bed's side of a wall's inner face, that face cannot be seen
-/// and the wall's label holds the board's top strip (and perhaps its outer face): returns the
-/// strip's points (the densest 1 cm height layer near the top), else `None`.
-fn top_strip_if_hidden(g: &[Vector3<f64>], centre: &Vector3<f64>, sensor: &Vector3<f64>) -> Option<Vec<Vector3<f64>>> {
+/// and the wall's label holds the board's top strip (and perhaps its outer face); when it is
+/// only just inside (`within` metres), the face is seen at grazing incidence, sparse and mixed
+/// with the strip. Either way: returns the strip's points (the densest 1 cm height layer near
+/// the top), else `None`.
+fn top_strip_if_hidden(
+    g: &[Vector3<f64>],
+    centre: &Vector3<f64>,
+    sensor: &Vector3<f64>,
+    within: f64,
+) -> Option<Vec<Vector3<f64>>> {
     let mean = g.iter().sum::<Vector3<f64>>() / g.len() as f64;
     let outward = Vector3::new(mean.x - centre.x, mean.y - centre.y, 0.0).try_normalize(1e-9)?;
     let mut across: Vec<f64> = g.iter().map(|p| outward.dot(p)).collect();
     let inner = median(&mut across);
-    if outward.dot(sensor) < inner - 0.02 {
+    if outward.dot(sensor) < inner - within {
         return None;
     }
     let zmax = g.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max);
@@ -377,7 +392,12 @@ fn top_strip_if_hidden(g: &[Vector3<f64>], centre: &Vector3<f64>, sensor: &Vecto
     }
     let top = (0..bins).max_by_key(|&b| hist[b])?;
     let z_strip = zmax - (top as f64 + 0.5) * 0.01;
-    Some(g.iter().filter(|p| (p.z - z_strip).abs() < 0.03).copied().collect())
+    Some(
+        g.iter()
+            .filter(|p| (p.z - z_strip).abs() < 0.03)
+            .copied()
+            .collect(),
+    )
 }
 
 impl BedCorners {
@@ -433,7 +453,7 @@ impl BedCorners {
             let fig = figures_from(&params).ok_or_else(|| {
                 StageError::failed("bed corners: the floor and wall planes do not intersect in four corners (walls near parallel?)")
             })?;
-            let edges = self.edges(&fitted, &fig, &every, sensor)?;
+            let edges = self.edges(&fitted, &groups, &fig, &every, sensor)?;
             pass += 1;
             // The first planes can be far off (a grazing board with its top strip in the
             // label tilts by degrees), so the cleaning is repeated until it settles.
@@ -548,11 +568,24 @@ impl BedCorners {
     fn edges(
         &self,
         fitted: &Fitted,
+        groups: &[Vec<Vector3<f64>>],
         fig: &[f64; 15],
         every: &[Vector3<f64>],
         sensor: Vector3<f64>,
     ) -> Result<Vec<TopEdge>, StageError> {
         let planes = &fitted.planes;
+        // Where to look for each top edge: high in the wall's own labelled points (the
+        // beams alone could find a coincidence far above the board).
+        let guesses: Vec<f64> = groups
+            .iter()
+            .map(|g| {
+                let mut h: Vec<f64> = g.iter().map(|p| planes[FLOOR].distance(p)).collect();
+                h.sort_by(f64::total_cmp);
+                h.get(((h.len() as f64) * 0.98) as usize)
+                    .copied()
+                    .unwrap_or(0.0)
+            })
+            .collect();
         let [a, b, c, d] = corners(fig);
         [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)]
             .par_iter()
@@ -581,6 +614,7 @@ impl BedCorners {
                     span: [s0 + inset, s1 - inset],
                     max_thickness_m: self.config.board_thickness_max_m,
                     sigma_range_m: planes[k].sigma_range_m.max(0.002),
+                    top_guess_m: guesses[k],
                 };
                 top_edge(every, &g).ok_or_else(|| {
                     StageError::failed(format!(
@@ -606,7 +640,7 @@ impl BedCorners {
             .map(|(k, g)| {
                 let name = SURFACES[k].1;
                 if let (true, FitModel::Rays { sensor }) = (k != FLOOR, model) {
-                    if let Some(strip) = top_strip_if_hidden(g, centre, &Vector3::from(sensor)) {
+                    if let Some(strip) = top_strip_if_hidden(g, centre, &Vector3::from(sensor), c.top_only_within_m) {
                         let tls = fit_plane(strip.iter().copied()).ok_or_else(|| {
                             StageError::failed(format!("{name}: its top strip does not define a plane"))
                         })?;
@@ -627,7 +661,11 @@ impl BedCorners {
                 Ok((p, None))
             })
             .collect();
-        let (planes, strips) = fits.into_iter().collect::<Result<Vec<_>, _>>()?.into_iter().unzip();
+        let (planes, strips) = fits
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter()
+            .unzip();
         Ok(Fitted { planes, strips })
     }
 
@@ -650,10 +688,14 @@ impl BedCorners {
                 "{name}: only the board's top is seen (the sensor is outside its inner face); measuring it needs the beam model (fit: rays and the sensor position)"
             )));
         };
-        let strip = fit_plane_model(g, model, Vector3::z(), c.trim_sigma)
-            .ok_or_else(|| StageError::failed(format!("{name}: its top strip does not define a plane")))?;
+        let strip = fit_plane_model(g, model, Vector3::z(), c.trim_sigma).ok_or_else(|| {
+            StageError::failed(format!("{name}: its top strip does not define a plane"))
+        })?;
         if g.len() < c.min_points {
-            return Err(StageError::failed(format!("{name}: only {} points on its top (option min_points)", g.len())));
+            return Err(StageError::failed(format!(
+                "{name}: only {} points on its top (option min_points)",
+                g.len()
+            )));
         }
         let along = Vector3::new(long_axis.x, long_axis.y, 0.0).normalize();
         let mean = g.iter().sum::<Vector3<f64>>() / g.len() as f64;
@@ -666,7 +708,10 @@ impl BedCorners {
         let guess = across[across.len() / 50];
         let mut s_along: Vec<f64> = g.iter().map(|p| along.dot(p)).collect();
         s_along.sort_by(f64::total_cmp);
-        let (s0, s1) = (s_along[s_along.len() / 20], s_along[s_along.len() * 19 / 20]);
+        let (s0, s1) = (
+            s_along[s_along.len() / 20],
+            s_along[s_along.len() * 19 / 20],
+        );
         let geometry = StripGeometry {
             sensor: Vector3::from(sensor),
             strip_normal: strip.normal,
@@ -677,8 +722,11 @@ impl BedCorners {
             guess,
             sigma_range_m: strip.sigma_range_m.max(0.002),
         };
-        let (edge, edge_sigma) = inner_edge(every, &geometry)
-            .ok_or_else(|| StageError::failed(format!("{name}: too few beams reach its top strip to find its inner edge")))?;
+        let (edge, edge_sigma) = inner_edge(every, &geometry).ok_or_else(|| {
+            StageError::failed(format!(
+                "{name}: too few beams reach its top strip to find its inner edge"
+            ))
+        })?;
         // Orientation about the vertical from the strip's length: the edge's sigma over the
         // strip's half length.
         let yaw_sigma = edge_sigma / ((s1 - s0).max(0.1) / 2.0);
@@ -686,7 +734,11 @@ impl BedCorners {
             normal: outward,
             offset: edge,
             tangent: [along, strip.normal],
-            covariance: nalgebra::Matrix3::from_diagonal(&Vector3::new(yaw_sigma * yaw_sigma, 0.0, edge_sigma * edge_sigma)),
+            covariance: nalgebra::Matrix3::from_diagonal(&Vector3::new(
+                yaw_sigma * yaw_sigma,
+                0.0,
+                edge_sigma * edge_sigma,
+            )),
             used: g.len(),
             sigma_range_m: strip.sigma_range_m,
             rms_m: strip.rms_m,
@@ -792,6 +844,7 @@ mod tests {
             min_spread_m: d_min_spread(),
             trim_sigma: d_trim(),
             board_thickness_max_m: d_thickness(),
+            top_only_within_m: d_top_only(),
         }
     }
 

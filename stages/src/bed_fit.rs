@@ -275,6 +275,8 @@ pub struct BoardGeometry {
     pub max_thickness_m: f64,
     /// Range noise (metres), from the face fit.
     pub sigma_range_m: f64,
+    /// Starting estimate of the edge's height (metres), e.g. high in the wall's points.
+    pub top_guess_m: f64,
 }
 
 /// Robust top edge of a board from the beams near it.
@@ -319,17 +321,17 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
             })
         })
         .collect();
-    // Only the beams hitting the face, and the face's top part, inform the edge.
-    let mut on_face: Vec<f64> = beams
+    let on_face = beams
         .iter()
-        .filter(|b| (b.range - b.face_range).abs() < 3.0 * g.sigma_range_m && b.h_face > 0.0)
-        .map(|b| b.h_face)
-        .collect();
-    if on_face.len() < 20 {
+        .filter(|b| {
+            (b.range - b.face_range).abs() < 3.0 * g.sigma_range_m
+                && (b.h_face - g.top_guess_m).abs() < 0.15
+        })
+        .count();
+    if on_face < 20 {
         return None;
     }
-    on_face.sort_by(f64::total_cmp);
-    let guess = on_face[((on_face.len() - 1) as f64 * 0.98) as usize];
+    let guess = g.top_guess_m;
     let cap = 3.0 * g.sigma_range_m;
     let near: Vec<&Beam> = beams
         .iter()
@@ -439,11 +441,18 @@ pub fn inner_edge(points: &[Vector3<f64>], g: &StripGeometry) -> Option<(f64, f6
                 && a >= g.span[0]
                 && a <= g.span[1]
                 && (across - g.guess).abs() < 0.1)
-                .then_some(Beam { range, strip_range, across })
+                .then_some(Beam {
+                    range,
+                    strip_range,
+                    across,
+                })
         })
         .collect();
     let cap = 3.0 * g.sigma_range_m;
-    let on_strip = beams.iter().filter(|b| (b.range - b.strip_range).abs() < cap).count();
+    let on_strip = beams
+        .iter()
+        .filter(|b| (b.range - b.strip_range).abs() < cap)
+        .count();
     if on_strip < 20 {
         return None;
     }
@@ -470,14 +479,21 @@ pub fn inner_edge(points: &[Vector3<f64>], g: &StripGeometry) -> Option<(f64, f6
             .into_par_iter()
             .map(|i| lo + i as f64 * step)
             .map(|x| (cost(x), x))
-            .reduce(|| (f64::INFINITY, 0.0), |a, b| if b.0 < a.0 { b } else { a })
+            .reduce(
+                || (f64::INFINITY, 0.0),
+                |a, b| if b.0 < a.0 { b } else { a },
+            )
             .1
     };
     let coarse = search(g.guess - 0.08, g.guess + 0.08, 0.001);
     let x = search(coarse - 0.0015, coarse + 0.0015, 0.0001);
     // Approximate 1-sigma: the beams within 1 cm of the edge locate it to about their
     // spacing across it each (a documented approximation).
-    let pinning = beams.iter().filter(|b| (b.across - x).abs() < 0.01).count().max(1);
+    let pinning = beams
+        .iter()
+        .filter(|b| (b.across - x).abs() < 0.01)
+        .count()
+        .max(1);
     Some((x, (0.02 / pinning as f64).max(0.0003)))
 }
 
