@@ -74,6 +74,7 @@ commands! {
     validate => Validate,
     graph => Graph,
     stages => Stages,
+    simulate => Simulate,
     evaluate => Evaluate,
 }
 

@@ -219,6 +219,9 @@ struct Fitted {
     strips: Vec<Option<(RayPlane, Vector3<f64>)>>,
 }
 
+/// A surface's plane, and for a wall seen from above only its top strip and centroid.
+type WallFit = (RayPlane, Option<(RayPlane, Vector3<f64>)>);
+
 impl Fitted {
     fn hidden(&self) -> [bool; 5] {
         std::array::from_fn(|k| self.strips[k].is_some())
@@ -634,7 +637,7 @@ impl BedCorners {
         every: &[Vector3<f64>],
     ) -> Result<Fitted, StageError> {
         let c = &self.config;
-        let fits: Vec<Result<(RayPlane, Option<(RayPlane, Vector3<f64>)>), StageError>> = groups
+        let fits: Vec<Result<WallFit, StageError>> = groups
             .par_iter()
             .enumerate()
             .map(|(k, g)| {
@@ -680,7 +683,7 @@ impl BedCorners {
         model: FitModel,
         centre: &Vector3<f64>,
         every: &[Vector3<f64>],
-    ) -> Result<(RayPlane, Option<(RayPlane, Vector3<f64>)>), StageError> {
+    ) -> Result<WallFit, StageError> {
         let c = &self.config;
         let name = SURFACES[k].1;
         let FitModel::Rays { sensor } = model else {
