@@ -218,7 +218,7 @@ pub fn evaluate(
                 mode: mode.into(),
                 yaw_deg,
                 offset_m,
-                truth: truth.unwrap_or_default(),
+                truth: truth.map(|t| *t).unwrap_or_default(),
                 measurement: None,
                 error: Some(error),
                 abs_errors: None,
@@ -244,7 +244,7 @@ pub fn evaluate(
     })
 }
 
-type SceneFailure = (Option<BedFigures>, String);
+type SceneFailure = (Option<Box<BedFigures>>, String);
 
 #[allow(clippy::too_many_arguments)]
 fn run_scene(
@@ -258,7 +258,7 @@ fn run_scene(
     offset_m: [f64; 2],
     seed: u64,
 ) -> Result<SceneResult, SceneFailure> {
-    let fail = |truth: Option<BedFigures>, stage: &str, e: &dyn std::fmt::Display| {
+    let fail = |truth: Option<Box<BedFigures>>, stage: &str, e: &dyn std::fmt::Display| {
         (truth, format!("{stage}: {e}"))
     };
     let dir = work.join(format!("scene-{index:03}"));
@@ -303,7 +303,7 @@ fn run_scene(
         CalibrationSource::Truth => {
             let cal = Calibration::from_world_from_rotation(from_rows(&truth.world_from_rotation));
             cal.save(&cal_file)
-                .map_err(|e| fail(Some(bed.clone()), "calibration", &e))?;
+                .map_err(|e| fail(Some(Box::new(bed.clone())), "calibration", &e))?;
         }
         CalibrationSource::Pipeline => {
             let cv = bay_scene(
@@ -313,9 +313,9 @@ fn run_scene(
                 mode,
                 seed ^ 0x5eed,
             )
-            .map_err(|e| (Some(bed.clone()), e.to_string()))?;
+            .map_err(|e| (Some(Box::new(bed.clone())), e.to_string()))?;
             let ct = simulate_to(&cv, &cal_dir)
-                .map_err(|e| fail(Some(bed.clone()), "simulate calibration", &e))?;
+                .map_err(|e| fail(Some(Box::new(bed.clone())), "simulate calibration", &e))?;
             let mut sets = encoder_sets(&cal_dir, &ct);
             sets.push(format!(
                 "capture={}",
@@ -328,7 +328,7 @@ fn run_scene(
                 &sets,
                 None,
             )
-            .map_err(|e| fail(Some(bed.clone()), "calibration pipeline", &e))?;
+            .map_err(|e| fail(Some(Box::new(bed.clone())), "calibration pipeline", &e))?;
         }
     }
     let mut sets = encoder_sets(&truck_dir, &truth);
@@ -344,13 +344,13 @@ fn run_scene(
         &sets,
         None,
     )
-    .map_err(|e| fail(Some(bed.clone()), "truck pipeline", &e))?;
+    .map_err(|e| fail(Some(Box::new(bed.clone())), "truck pipeline", &e))?;
     let m = run
         .outputs
         .values()
         .find_map(|out| out.measurement.clone())
         .ok_or((
-            Some(bed.clone()),
+            Some(Box::new(bed.clone())),
             "the truck pipeline gave no measurement".to_string(),
         ))?;
     let f = &m.figures;
