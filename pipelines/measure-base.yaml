@@ -51,3 +51,4 @@ stages:
     width_mm: [1000, 3000]
     height_mm: [100, 1500]
     repark_omega_deg: 1.0
+    top_only_walls: true           # this bay's sensor is outside the trucks' left boards

@@ -76,10 +76,14 @@ pub struct BedCornersConfig {
     /// all) is measured at the inner edge of its top instead (metres, horizontal).
     #[serde(default = "d_top_only")]
     pub top_only_within_m: f64,
+    /// Measure walls whose inner face the sensor cannot see at the inner edge of their top
+    /// (assumes boards perpendicular to the floor). Off: such a wall is an error.
+    #[serde(default)]
+    pub top_only_walls: bool,
 }
 
 fn d_top_only() -> f64 {
-    0.5
+    0.02
 }
 
 fn positive(v: f64) -> bool {
@@ -393,7 +397,10 @@ fn top_strip_if_hidden(
             hist[b] += 1;
         }
     }
-    let top = (0..bins).max_by_key(|&b| hist[b])?;
+    // The top-most dense layer: the strip, not the outer face below it (which, seen from
+    // outside, can hold more points per centimetre of height).
+    let peak = *hist.iter().max()?;
+    let top = (0..bins).find(|&b| hist[b] * 10 >= peak * 3)?;
     let z_strip = zmax - (top as f64 + 0.5) * 0.01;
     Some(
         g.iter()
@@ -642,7 +649,7 @@ impl BedCorners {
             .enumerate()
             .map(|(k, g)| {
                 let name = SURFACES[k].1;
-                if let (true, FitModel::Rays { sensor }) = (k != FLOOR, model) {
+                if let (true, FitModel::Rays { sensor }) = (k != FLOOR && c.top_only_walls, model) {
                     if let Some(strip) = top_strip_if_hidden(g, centre, &Vector3::from(sensor), c.top_only_within_m) {
                         let tls = fit_plane(strip.iter().copied()).ok_or_else(|| {
                             StageError::failed(format!("{name}: its top strip does not define a plane"))
@@ -848,6 +855,7 @@ mod tests {
             trim_sigma: d_trim(),
             board_thickness_max_m: d_thickness(),
             top_only_within_m: d_top_only(),
+            top_only_walls: true,
         }
     }
 
