@@ -76,6 +76,7 @@ commands! {
     stages => Stages,
     simulate => Simulate,
     demo => Demo,
+    evaluate => Evaluate,
 }
 
 /// bedscan: measure a truck's cargo bed from one sweep of a rotating SICK LMS1xx.
