@@ -13,6 +13,7 @@ params:
   rate_deg_s: null         # constant platform rate, when there is no encoder
   time_offset_s: 0.0       # stamp -> beam 0 offset
   r_m: 0.0168              # optical centre to rotation axis (paper: 16.8 mm)
+  min_plane_points: 500    # fewest points a board must have (depends on its distance and the sweep)
 stages:
   decode:
     type: decode_sick
@@ -38,6 +39,13 @@ stages:
   planes:
     type: ransac_planes
     inputs: [sor]
+    distance_threshold: 0.04   # about 3 sigma of the LMS1xx range noise (12 mm)
+    max_planes: 3              # ground + the two boards
+    min_planes: 3
+    min_inliers: ${min_plane_points}
+    max_iterations: 5000
+    confidence: 0.999
+    seed: 1
   calibrate:
     type: calibrate_321
     inputs: [planes]

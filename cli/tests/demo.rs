@@ -17,14 +17,13 @@ fn read_json(path: &Path) -> serde_json::Value {
 }
 
 #[test]
-#[ignore = "needs the sor and ransac_planes stages (issue 5) and pipelines/trucks/*.yaml (issue 7) on main; run with --ignored once they land"]
 fn demo_runs_end_to_end_and_agrees_with_truth() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
-    // A coarser sweep (the platform turns 4x faster) keeps the debug-build test quick.
+    // A coarser sweep (the platform turns 2x faster) keeps the debug-build test quick.
     let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
         .current_dir(workspace_root())
-        .args(["demo", "--speedup", "4", "--out"])
+        .args(["demo", "--speedup", "2", "--out"])
         .arg(&out)
         .output()
         .unwrap();
@@ -54,12 +53,30 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
         );
         let unit = row["unit"].as_str().unwrap();
         let floor = if unit == "deg" { 0.005 } else { 1.0 };
+        // The corners' sigma is conditional on the calibration (W as measured); against the
+        // simulator's true W the calibration's own measured error adds to it: its origin error
+        // plus its rotation error over the corner's distance from o2.
+        let frame = if name.starts_with("A ") {
+            let a = demo["measurement"]["a_mm"].as_array().unwrap();
+            let dist = a
+                .iter()
+                .map(|v| v.as_f64().unwrap().powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let c = &demo["calibration"];
+            c["origin_error_mm"].as_f64().unwrap()
+                + c["rotation_error_deg"].as_f64().unwrap().to_radians() * dist
+        } else if name == "omega" {
+            demo["calibration"]["rotation_error_deg"].as_f64().unwrap()
+        } else {
+            0.0
+        };
         assert!(
             sigma.is_finite() && sigma > 0.0 && sigma < if unit == "deg" { 0.2 } else { 20.0 },
             "{name}: sigma {sigma}"
         );
         assert!(
-            error.abs() <= 4.0 * sigma + floor,
+            error.abs() <= 4.0 * sigma + floor + frame,
             "{name}: error {error} {unit} against 1-sigma {sigma}"
         );
     }

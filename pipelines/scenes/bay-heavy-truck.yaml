@@ -33,5 +33,5 @@ objects:
   - type: ground
   - type: truck
     kind: heavy
-    centre_m: [1.9, 8.2]
+    centre_m: [3.2, 8.2]  # under the scanner: every inner board face is in view
     heading_deg: -90.6        # cab toward -y; omega = -0.6 deg

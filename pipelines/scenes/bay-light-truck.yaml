@@ -33,5 +33,5 @@ objects:
   - type: ground
   - type: truck
     kind: light
-    centre_m: [1.75, 4.5]
+    centre_m: [3.2, 5.3]  # under the scanner: every inner board face is in view
     heading_deg: -88.5        # cab toward -y; omega = +1.5 deg

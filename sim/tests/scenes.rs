@@ -281,7 +281,7 @@ fn bad_scenes_get_errors_that_name_the_place() {
     // A scanner inside an object.
     let text = good.replace(
         "position_m: [3.2, 6.5, 6.0]",
-        "position_m: [1.83, 1.41, 1.5]",
+        "position_m: [3.28, 2.21, 1.5]",
     );
     let e = Scene::from_yaml_str(&text).unwrap_err().to_string();
     assert!(e.contains("objects[1]") && e.contains("inside"), "{e}");
