@@ -42,6 +42,9 @@ stages:
     region_min: ${region_min}
     region_max: ${region_max}
     cab_toward: ${cab_toward}
+    # The floor far from the scanner is sampled sparsely, so its connected patch can end up to
+    # ~2 m short of a far wall (a long bed's rear board): search that far for the wall.
+    wall_search_m: 2.0
   corners:
     type: bed_corners
     inputs: [segment]
