@@ -95,6 +95,19 @@ impl Calibration {
         Ok(cal)
     }
 
+    /// Loads a calibration file a stage names in its options, at build time. Under
+    /// `bedscan validate` (and `graph`) a file that does not exist yet is accepted (`None`):
+    /// the calibration pipeline writes it later. A file that exists is always checked.
+    pub fn load_for_build(
+        path: &Path,
+        ctx: &crate::stage::BuildContext,
+    ) -> Result<Option<Self>, StageError> {
+        if ctx.validate_only && !path.exists() {
+            return Ok(None);
+        }
+        Self::load(path).map(Some)
+    }
+
     /// Checks the matrices (rigid, mutually inverse) and the offset (finite).
     pub fn check(&self) -> Result<(), String> {
         let w = self.world_from_rotation();
@@ -128,6 +141,27 @@ impl Calibration {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_missing_file_is_accepted_only_under_validate() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("later.yaml");
+        let validate = crate::stage::BuildContext {
+            validate_only: true,
+            ..Default::default()
+        };
+        assert!(Calibration::load_for_build(&missing, &validate)
+            .unwrap()
+            .is_none());
+        let run = crate::stage::BuildContext::default();
+        let e = Calibration::load_for_build(&missing, &run)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("later.yaml"), "{e}");
+        // An existing but broken file is refused even under validate.
+        std::fs::write(&missing, "world_from_rotation: 3\n").unwrap();
+        assert!(Calibration::load_for_build(&missing, &validate).is_err());
+    }
 
     #[test]
     fn round_trip_and_refuses_non_rigid() {

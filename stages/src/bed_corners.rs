@@ -135,7 +135,7 @@ impl Stage for BedCorners {
     const SUMMARY: &'static str =
         "Measure a labelled bed: corners A-D, length, width, height, omega, repark, 1-sigma (mm, deg)";
 
-    fn new(config: BedCornersConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
+    fn new(config: BedCornersConfig, ctx: &BuildContext) -> Result<Self, StageError> {
         for (name, r) in [
             ("length_mm", config.length_mm),
             ("width_mm", config.width_mm),
@@ -169,8 +169,8 @@ impl Stage for BedCorners {
         let mut sensor = config.sensor_position;
         if sensor.is_none() && !config.calibration.is_empty() {
             let path = PathBuf::from(&config.calibration);
-            let cal = Calibration::load(&path)?;
-            sensor = Some(sensor_from_calibration(&cal));
+            sensor =
+                Calibration::load_for_build(&path, ctx)?.map(|cal| sensor_from_calibration(&cal));
         }
         Ok(BedCorners { config, sensor })
     }

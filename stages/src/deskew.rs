@@ -443,7 +443,7 @@ impl Stage for Deskew {
     const SUMMARY: &'static str =
         "cloud in L -> cloud in R: platform angle per beam (encoder log, telegram encoder, or rate), paper eq. (1)";
 
-    fn new(config: DeskewConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
+    fn new(config: DeskewConfig, ctx: &BuildContext) -> Result<Self, StageError> {
         if !config.r_m.is_finite() || config.r_m.abs() > 1.0 {
             return Err(StageError::param(
                 "r_m",
@@ -520,7 +520,8 @@ impl Stage for Deskew {
                     (b, "range_offset_m")
                 }
                 (None, false) => (
-                    Calibration::load(&PathBuf::from(&config.calibration))?.range_offset_m,
+                    Calibration::load_for_build(&PathBuf::from(&config.calibration), ctx)?
+                        .map_or(0.0, |cal| cal.range_offset_m),
                     "calibration",
                 ),
                 (None, true) => (0.0, "none"),

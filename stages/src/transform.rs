@@ -80,7 +80,7 @@ impl Stage for Transform {
     const TYPE: &'static str = "transform";
     const SUMMARY: &'static str = "cloud in R -> cloud in W with world_from_rotation (calibration file, inline 4x4, or input)";
 
-    fn new(config: TransformConfig, _ctx: &BuildContext) -> Result<Self, StageError> {
+    fn new(config: TransformConfig, ctx: &BuildContext) -> Result<Self, StageError> {
         if !(config.rigid_tolerance > 0.0 && config.rigid_tolerance < 0.1) {
             return Err(StageError::param(
                 "rigid_tolerance",
@@ -96,8 +96,10 @@ impl Stage for Transform {
             }
             (false, None) => {
                 let path = PathBuf::from(&config.calibration);
-                let cal = Calibration::load(&path)?;
-                Some((cal.world_from_rotation(), "calibration"))
+                // Under validate a not-yet-written file stands for a rigid motion.
+                let m = Calibration::load_for_build(&path, ctx)?
+                    .map_or_else(Matrix4::identity, |cal| cal.world_from_rotation());
+                Some((m, "calibration"))
             }
             (true, Some(rows)) => {
                 let m = from_rows(&rows);
