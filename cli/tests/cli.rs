@@ -116,3 +116,26 @@ fn validate_graph_and_stages() {
     assert_eq!(code, 2);
     assert!(stderr.contains("did you mean `read_las`?"), "{stderr}");
 }
+
+#[test]
+fn graph_render_needs_a_known_extension_and_uses_graphviz_when_present() {
+    let dir = tempfile::tempdir().unwrap();
+    setup(dir.path());
+    let (code, _, err) = bedscan(&["graph", "p.yaml", "--render", "g.txt"], dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains(".svg, .png or .pdf"), "{err}");
+
+    let (code, _, err) = bedscan(&["graph", "p.yaml", "--render", "g.svg"], dir.path());
+    let svg = dir.path().join("g.svg");
+    let have_dot = Command::new("dot").arg("-V").output().is_ok();
+    if have_dot {
+        assert_eq!(code, 0, "{err}");
+        let text = std::fs::read_to_string(&svg).unwrap();
+        assert!(text.contains("<svg") && text.contains("read"), "{text}");
+    } else {
+        // Without Graphviz: a clear error that says what to install, and no file.
+        assert_eq!(code, 1, "{err}");
+        assert!(err.contains("apt-get install graphviz"), "{err}");
+        assert!(!svg.exists());
+    }
+}
