@@ -507,28 +507,8 @@ impl BedCorners {
             ((std::f64::consts::FRAC_PI_2 * mean_sigma2 / 4.0) + floor.covariance[(2, 2)]).sqrt();
 
         let sig = self.propagate(planes, model, &groups, &centre, &every, range_offset_sigma)?;
-        let mm = |i: usize| [fig[i] * 1000.0, fig[i + 1] * 1000.0, fig[i + 2] * 1000.0];
-        let smm = |i: usize| [sig[i] * 1000.0, sig[i + 1] * 1000.0, sig[i + 2] * 1000.0];
-        let figures = BedFigures {
-            a_mm: mm(0),
-            b_mm: mm(3),
-            c_mm: mm(6),
-            d_mm: mm(9),
-            length_mm: fig[12] * 1000.0,
-            width_mm: fig[13] * 1000.0,
-            height_mm: height * 1000.0,
-            omega_deg: fig[14],
-        };
-        let sigma = BedFigures {
-            a_mm: smm(0),
-            b_mm: smm(3),
-            c_mm: smm(6),
-            d_mm: smm(9),
-            length_mm: sig[12] * 1000.0,
-            width_mm: sig[13] * 1000.0,
-            height_mm: height_sigma * 1000.0,
-            omega_deg: sig[14],
-        };
+        let figures = figures_in_mm(&fig, height);
+        let sigma = figures_in_mm(&sig, height_sigma);
         for (name, value, range) in [
             ("length", figures.length_mm, c.length_mm),
             ("width", figures.width_mm, c.width_mm),
@@ -827,6 +807,23 @@ impl BedCorners {
         Ok(std::array::from_fn(|r| {
             (out[(r, r)] + extra[r] * extra[r]).max(0.0).sqrt()
         }))
+    }
+}
+
+/// Figures from the corner/length/width/omega vector `v` (A, B, C, D in metres, length and
+/// width in metres, omega in degrees) and a height in metres, as the report's millimetres.
+/// The same layout serves the values and their 1-sigma.
+fn figures_in_mm(v: &[f64], height_m: f64) -> BedFigures {
+    let mm = |i: usize| [v[i] * 1000.0, v[i + 1] * 1000.0, v[i + 2] * 1000.0];
+    BedFigures {
+        a_mm: mm(0),
+        b_mm: mm(3),
+        c_mm: mm(6),
+        d_mm: mm(9),
+        length_mm: v[12] * 1000.0,
+        width_mm: v[13] * 1000.0,
+        height_mm: height_m * 1000.0,
+        omega_deg: v[14],
     }
 }
 
