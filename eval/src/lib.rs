@@ -14,6 +14,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use serde_yaml_ng::Value;
 
+pub mod calibration;
+
 /// Where the calibration each truck sweep uses comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -44,8 +46,60 @@ pub struct EvalOptions {
     pub calibration: CalibrationSource,
     /// The repository's `pipelines/` directory (scenes, calibrate.yaml, trucks/).
     pub pipelines_dir: PathBuf,
-    /// Extra `--set` overrides for the truck pipelines (e.g. another segmenter).
+    /// Extra `--set` overrides for the truck pipelines.
     pub truck_sets: Vec<String>,
+    /// The segmenters to compare on the same recordings: `builtin` (the truck pipeline's own
+    /// `segment_bed`) or the name of a segmenter plugin, which replaces the `segment` stage
+    /// (`segment.type=plugin`) and gets the same options. Empty: `builtin` only.
+    pub segmenters: Vec<String>,
+    /// Where plugins are looked up, in order (the CLI passes
+    /// `bedscan_pipeline::plugin_host::search_dirs()`: BEDSCAN_PLUGIN_PATH, then the
+    /// executable's directory).
+    pub plugin_dirs: Vec<PathBuf>,
+}
+
+/// The name under which [`EvalOptions::segmenters`] means the pipeline's own segmenter.
+pub const BUILTIN_SEGMENTER: &str = "builtin";
+
+/// The package that builds a shipped plugin, for the "not built" hint.
+fn shipped_plugin_package(name: &str) -> Option<&'static str> {
+    match name {
+        "bands" => Some("bedscan-plugin-bands"),
+        "minimal" => Some("bedscan-plugin-minimal"),
+        _ => None,
+    }
+}
+
+/// The `--set`s that make a truck pipeline use `segmenter`, with the plugin file it resolved
+/// to. A plugin is looked up by the `plugin` stage's file-name convention in `dirs`; a plugin
+/// that is not found is an error saying how to build it.
+fn segmenter_sets(
+    segmenter: &str,
+    dirs: &[PathBuf],
+) -> Result<(Vec<String>, Option<PathBuf>), EvalError> {
+    if segmenter == BUILTIN_SEGMENTER {
+        return Ok((vec![], None));
+    }
+    use bedscan_pipeline::plugin_host;
+    let path = plugin_host::resolve_name(segmenter, dirs).map_err(|e| {
+        let build = match shipped_plugin_package(segmenter) {
+            Some(package) => format!(
+                "; it ships with bedscan: build it with `cargo build --release -p {package}` (or `cargo build --release --workspace`), which puts it next to target/release/bedscan"
+            ),
+            None => String::new(),
+        };
+        setup(format!("segmenter `{segmenter}`: {e}{build}"))
+    })?;
+    // Loading it here turns a stale or broken plugin into one clear error up front instead
+    // of one failure per scene.
+    plugin_host::load(&path).map_err(|e| setup(format!("segmenter `{segmenter}`: {e}")))?;
+    Ok((
+        vec![
+            "segment.type=plugin".into(),
+            format!("segment.path={}", path.display()),
+        ],
+        Some(path),
+    ))
 }
 
 /// One scene's outcome.
@@ -73,14 +127,26 @@ pub struct Summary {
     pub mean: [f64; 5],
 }
 
+/// One segmenter's results on every scene.
+#[derive(Clone, Debug, Serialize)]
+pub struct SegmenterEvaluation {
+    /// `builtin` or the plugin's name.
+    pub segmenter: String,
+    /// The plugin file used (plugins only).
+    pub plugin_path: Option<PathBuf>,
+    pub results: Vec<SceneResult>,
+    pub summary: Summary,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct Evaluation {
     pub calibration: CalibrationSource,
     pub bias_m: f64,
     pub sigma_m: f64,
     pub dust_fraction: f64,
-    pub results: Vec<SceneResult>,
-    pub summary: Summary,
+    /// In the order of [`EvalOptions::segmenters`]; all ran on the same recordings and
+    /// calibrations.
+    pub segmenters: Vec<SegmenterEvaluation>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -89,7 +155,7 @@ pub enum EvalError {
     Setup(String),
 }
 
-fn setup(e: impl std::fmt::Display) -> EvalError {
+pub(crate) fn setup(e: impl std::fmt::Display) -> EvalError {
     EvalError::Setup(e.to_string())
 }
 
@@ -157,7 +223,7 @@ fn simulate_to(v: &Value, dir: &Path) -> Result<bedscan_sim::truth::Truth, Strin
     Ok(sim.truth)
 }
 
-fn encoder_sets(dir: &Path, truth: &bedscan_sim::truth::Truth) -> Vec<String> {
+pub(crate) fn encoder_sets(dir: &Path, truth: &bedscan_sim::truth::Truth) -> Vec<String> {
     let e = &truth.encoder;
     let mut sets = vec![];
     if let Some(file) = &e.file {
@@ -173,7 +239,8 @@ fn encoder_sets(dir: &Path, truth: &bedscan_sim::truth::Truth) -> Vec<String> {
     sets
 }
 
-/// Runs the evaluation.
+/// Runs the evaluation: every scene is simulated (and calibrated) once, then measured by
+/// each segmenter.
 pub fn evaluate(
     o: &EvalOptions,
     registry: &Registry,
@@ -192,8 +259,20 @@ pub fn evaluate(
             "the calibrate_321 stage is not built in: use --calibration truth",
         ));
     }
+    let names: Vec<String> = if o.segmenters.is_empty() {
+        vec![BUILTIN_SEGMENTER.into()]
+    } else {
+        o.segmenters.clone()
+    };
+    let mut segmenters = vec![];
+    for name in &names {
+        if names.iter().filter(|n| *n == name).count() > 1 {
+            return Err(setup(format!("segmenter `{name}` is given twice")));
+        }
+        let (sets, plugin_path) = segmenter_sets(name, &o.plugin_dirs)?;
+        segmenters.push((name.clone(), sets, plugin_path, vec![]));
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
-    let mut results = vec![];
     for index in 0..o.count {
         let truck = o.trucks[index % o.trucks.len()].clone();
         let mode = if index % 2 == 0 {
@@ -207,47 +286,103 @@ pub fn evaluate(
             rng.random_range(-o.max_offset_m[1]..=o.max_offset_m[1]),
         ];
         let seed = rng.random::<u64>() >> 1;
-        let result = run_scene(
+        let failed = |truth: Option<Box<BedFigures>>, error: String| SceneResult {
+            index,
+            truck: truck.clone(),
+            mode: mode.into(),
+            yaw_deg,
+            offset_m,
+            truth: truth.map(|t| *t).unwrap_or_default(),
+            measurement: None,
+            error: Some(error),
+            abs_errors: None,
+        };
+        match prepare_scene(
             o, registry, work, index, &truck, mode, yaw_deg, offset_m, seed,
-        );
-        results.push(match result {
-            Ok(r) => r,
-            Err((truth, error)) => SceneResult {
-                index,
-                truck,
-                mode: mode.into(),
-                yaw_deg,
-                offset_m,
-                truth: truth.map(|t| *t).unwrap_or_default(),
-                measurement: None,
-                error: Some(error),
-                abs_errors: None,
-            },
-        });
+        ) {
+            Ok(prepared) => {
+                for (_, sets, _, results) in &mut segmenters {
+                    let result = measure_scene(o, registry, &prepared, sets).map(|m| {
+                        let abs_errors = Some(abs_errors(&m.figures, &prepared.bed));
+                        SceneResult {
+                            index,
+                            truck: truck.clone(),
+                            mode: mode.into(),
+                            yaw_deg,
+                            offset_m,
+                            truth: prepared.bed.clone(),
+                            measurement: Some(m),
+                            error: None,
+                            abs_errors,
+                        }
+                    });
+                    results.push(result.unwrap_or_else(|(truth, error)| failed(truth, error)));
+                }
+            }
+            Err((truth, error)) => {
+                for (_, _, _, results) in &mut segmenters {
+                    results.push(failed(truth.clone(), error.clone()));
+                }
+            }
+        }
     }
-    let ok: Vec<[f64; 5]> = results.iter().filter_map(|r| r.abs_errors).collect();
-    let worst = std::array::from_fn(|k| ok.iter().map(|e| e[k]).fold(0.0, f64::max));
-    let mean =
-        std::array::from_fn(|k| ok.iter().map(|e| e[k]).sum::<f64>() / ok.len().max(1) as f64);
     Ok(Evaluation {
         calibration: o.calibration,
         bias_m: o.bias_m,
         sigma_m: o.sigma_m,
         dust_fraction: o.dust_fraction,
-        summary: Summary {
-            scenes: results.len(),
-            failed: results.len() - ok.len(),
-            worst,
-            mean,
-        },
-        results,
+        segmenters: segmenters
+            .into_iter()
+            .map(|(segmenter, _, plugin_path, results)| SegmenterEvaluation {
+                segmenter,
+                plugin_path,
+                summary: summarise(&results),
+                results,
+            })
+            .collect(),
     })
+}
+
+fn summarise(results: &[SceneResult]) -> Summary {
+    let ok: Vec<[f64; 5]> = results.iter().filter_map(|r| r.abs_errors).collect();
+    let worst = std::array::from_fn(|k| ok.iter().map(|e| e[k]).fold(0.0, f64::max));
+    let mean =
+        std::array::from_fn(|k| ok.iter().map(|e| e[k]).sum::<f64>() / ok.len().max(1) as f64);
+    Summary {
+        scenes: results.len(),
+        failed: results.len() - ok.len(),
+        worst,
+        mean,
+    }
+}
+
+/// |measured - truth|: length, width, height (mm), |A - A_true| (mm), omega (deg).
+fn abs_errors(f: &BedFigures, bed: &BedFigures) -> [f64; 5] {
+    let a_err = ((f.a_mm[0] - bed.a_mm[0]).powi(2)
+        + (f.a_mm[1] - bed.a_mm[1]).powi(2)
+        + (f.a_mm[2] - bed.a_mm[2]).powi(2))
+    .sqrt();
+    [
+        (f.length_mm - bed.length_mm).abs(),
+        (f.width_mm - bed.width_mm).abs(),
+        (f.height_mm - bed.height_mm).abs(),
+        a_err,
+        (f.omega_deg - bed.omega_deg).abs(),
+    ]
 }
 
 type SceneFailure = (Option<Box<BedFigures>>, String);
 
+/// A simulated truck sweep with its calibration, ready for any segmenter.
+struct PreparedScene {
+    truck: String,
+    bed: BedFigures,
+    /// The `--set`s pointing the truck pipeline at the recording and the calibration.
+    sets: Vec<String>,
+}
+
 #[allow(clippy::too_many_arguments)]
-fn run_scene(
+fn prepare_scene(
     o: &EvalOptions,
     registry: &Registry,
     work: &Path,
@@ -257,7 +392,7 @@ fn run_scene(
     yaw_deg: f64,
     offset_m: [f64; 2],
     seed: u64,
-) -> Result<SceneResult, SceneFailure> {
+) -> Result<PreparedScene, SceneFailure> {
     let fail = |truth: Option<Box<BedFigures>>, stage: &str, e: &dyn std::fmt::Display| {
         (truth, format!("{stage}: {e}"))
     };
@@ -279,10 +414,8 @@ fn run_scene(
         .iter_mut()
         .find(|ob| ob["type"].as_str() == Some("truck"))
         .ok_or((None, "scene has no truck".to_string()))?;
-    let heading = truck_obj["heading_deg"].as_f64().unwrap_or(-90.0);
     // Straight is cab toward -y (heading -90); omega = heading + 90.
     truck_obj["heading_deg"] = (-90.0 + yaw_deg).into();
-    let _ = heading;
     for key in ["centre_m", "corner_a_m"] {
         if let Some(seq) = truck_obj[key].as_sequence_mut() {
             let x = seq[0].as_f64().unwrap_or(0.0) + offset_m[0];
@@ -297,13 +430,14 @@ fn run_scene(
         .ok_or((None, "truth has no bed".to_string()))?
         .figures
         .clone();
+    let with_bed = || Some(Box::new(bed.clone()));
     // The calibration of the same bay, same scanner and bias.
     let cal_file = dir.join("calibration.yaml");
     match o.calibration {
         CalibrationSource::Truth => {
             let cal = Calibration::from_world_from_rotation(from_rows(&truth.world_from_rotation));
             cal.save(&cal_file)
-                .map_err(|e| fail(Some(Box::new(bed.clone())), "calibration", &e))?;
+                .map_err(|e| fail(with_bed(), "calibration", &e))?;
         }
         CalibrationSource::Pipeline => {
             let cv = bay_scene(
@@ -313,9 +447,9 @@ fn run_scene(
                 mode,
                 seed ^ 0x5eed,
             )
-            .map_err(|e| (Some(Box::new(bed.clone())), e.to_string()))?;
+            .map_err(|e| (with_bed(), e.to_string()))?;
             let ct = simulate_to(&cv, &cal_dir)
-                .map_err(|e| fail(Some(Box::new(bed.clone())), "simulate calibration", &e))?;
+                .map_err(|e| fail(with_bed(), "simulate calibration", &e))?;
             let mut sets = encoder_sets(&cal_dir, &ct);
             sets.push(format!(
                 "capture={}",
@@ -328,7 +462,7 @@ fn run_scene(
                 &sets,
                 None,
             )
-            .map_err(|e| fail(Some(Box::new(bed.clone())), "calibration pipeline", &e))?;
+            .map_err(|e| fail(with_bed(), "calibration pipeline", &e))?;
         }
     }
     let mut sets = encoder_sets(&truck_dir, &truth);
@@ -338,56 +472,119 @@ fn run_scene(
     ));
     sets.push(format!("calibration={}", cal_file.display()));
     sets.extend(o.truck_sets.iter().cloned());
+    Ok(PreparedScene {
+        truck: truck.into(),
+        bed,
+        sets,
+    })
+}
+
+/// Runs the scene's truck pipeline with one segmenter's `--set`s.
+fn measure_scene(
+    o: &EvalOptions,
+    registry: &Registry,
+    scene: &PreparedScene,
+    segmenter_sets: &[String],
+) -> Result<Measurement, SceneFailure> {
+    let with_bed = || Some(Box::new(scene.bed.clone()));
+    let mut sets = scene.sets.clone();
+    sets.extend(segmenter_sets.iter().cloned());
     let run = bedscan_pipeline::run_file(
-        &o.pipelines_dir.join(truck_pipeline(truck)),
+        &o.pipelines_dir.join(truck_pipeline(&scene.truck)),
         registry,
         &sets,
         None,
     )
-    .map_err(|e| fail(Some(Box::new(bed.clone())), "truck pipeline", &e))?;
+    .map_err(|e| (with_bed(), format!("truck pipeline: {e}")))?;
     let m = run
         .outputs
         .values()
         .find_map(|out| out.measurement.clone())
         .ok_or((
-            Some(Box::new(bed.clone())),
+            with_bed(),
             "the truck pipeline gave no measurement".to_string(),
         ))?;
-    let f = &m.figures;
-    let a_err = ((f.a_mm[0] - bed.a_mm[0]).powi(2)
-        + (f.a_mm[1] - bed.a_mm[1]).powi(2)
-        + (f.a_mm[2] - bed.a_mm[2]).powi(2))
-    .sqrt();
-    let abs_errors = [
-        (f.length_mm - bed.length_mm).abs(),
-        (f.width_mm - bed.width_mm).abs(),
-        (f.height_mm - bed.height_mm).abs(),
-        a_err,
-        (f.omega_deg - bed.omega_deg).abs(),
-    ];
-    Ok(SceneResult {
-        index,
-        truck: truck.into(),
-        mode: mode.into(),
-        yaw_deg,
-        offset_m,
-        truth: bed,
-        measurement: Some((*m).clone()),
-        error: None,
-        abs_errors: Some(abs_errors),
-    })
+    Ok((*m).clone())
 }
 
-/// The Table-3-like text table.
+/// The Table-3-like text table of each segmenter, then (with several) their summaries side
+/// by side.
 pub fn table(e: &Evaluation) -> String {
-    let mut s = String::new();
-    s.push_str(&format!(
+    let mut s = format!(
         "calibration: {:?}, range sigma {:.1} mm, bias {:.1} mm, dust {:.1}%\n",
         e.calibration,
         e.sigma_m * 1000.0,
         e.bias_m * 1000.0,
         e.dust_fraction * 100.0
-    ));
+    );
+    for seg in &e.segmenters {
+        s.push_str(&format!("\nsegmenter: {}", seg.segmenter));
+        if let Some(path) = &seg.plugin_path {
+            s.push_str(&format!(" ({})", path.display()));
+        }
+        s.push('\n');
+        s.push_str(&segmenter_table(seg));
+    }
+    if e.segmenters.len() > 1 {
+        s.push('\n');
+        s.push_str(&comparison_table(e));
+    }
+    s
+}
+
+/// Worst and mean error per figure of every segmenter, and each one's ratio to the first.
+pub fn comparison_table(e: &Evaluation) -> String {
+    const FIGURES: [&str; 5] = ["length mm", "width mm", "height mm", "A mm", "omega deg"];
+    let mut s = format!("{:<28}", "worst / mean error");
+    for f in FIGURES {
+        s.push_str(&format!(" | {f:>15}"));
+    }
+    s.push_str(" | failed\n");
+    let Some(first) = e.segmenters.first() else {
+        return s;
+    };
+    let row = |label: &str, worst: [f64; 5], mean: [f64; 5], tail: String, ratio: bool| {
+        let mut line = format!("{label:<28}");
+        for k in 0..5 {
+            line.push_str(&if ratio {
+                format!(" | {:>6.2}x {:>6.2}x", worst[k], mean[k])
+            } else if k == 4 {
+                format!(" | {:>7.3} {:>7.3}", worst[k], mean[k])
+            } else {
+                format!(" | {:>7.1} {:>7.1}", worst[k], mean[k])
+            });
+        }
+        line.push_str(&format!(" | {tail}\n"));
+        line
+    };
+    for seg in &e.segmenters {
+        let m = &seg.summary;
+        s.push_str(&row(
+            &seg.segmenter,
+            m.worst,
+            m.mean,
+            format!("{} of {}", m.failed, m.scenes),
+            false,
+        ));
+    }
+    let base = &first.summary;
+    for seg in &e.segmenters[1..] {
+        let m = &seg.summary;
+        let ratio = |a: [f64; 5], b: [f64; 5]| std::array::from_fn(|k| a[k] / b[k]);
+        s.push_str(&row(
+            &format!("{} / {}", seg.segmenter, first.segmenter),
+            ratio(m.worst, base.worst),
+            ratio(m.mean, base.mean),
+            String::new(),
+            true,
+        ));
+    }
+    s
+}
+
+/// One segmenter's rows and its worst and mean errors.
+fn segmenter_table(e: &SegmenterEvaluation) -> String {
+    let mut s = String::new();
     s.push_str(&format!(
         "{:>3} {:<8} {:<12} {:>6} | {:>18} {:>18} {:>16} | {:>26} | {:>15}\n",
         "#",

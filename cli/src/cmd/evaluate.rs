@@ -1,9 +1,14 @@
 //! `bedscan evaluate [--count N] [--seed S] [--trucks light,heavy,foam_bed] [--bias-mm B]
-//! [--calibration pipeline|truth] [--json] [--set k=v]...`
+//! [--calibration pipeline|truth] [--segmenter builtin,bands] [--json] [--set k=v]...`
+//!
+//! `bedscan evaluate --calibration-accuracy [--seeds N] [--calibration-scene FILE]`: the
+//! calibration pipeline alone, over seeds x both scanner modes x bias 0 and `--bias-mm`.
 
 use std::path::PathBuf;
 
+use bedscan_eval::calibration::{calibration_table, evaluate_calibration, CalibrationOptions};
 use bedscan_eval::{evaluate, table, CalibrationSource, EvalOptions};
+use bedscan_sim::Mode;
 
 use crate::Failure;
 
@@ -40,9 +45,27 @@ pub struct Args {
     /// The repository's pipelines directory.
     #[arg(long, default_value = "pipelines")]
     pub pipelines: PathBuf,
-    /// Override for the truck pipelines, e.g. `--set segment.type=plugin` (repeatable).
+    /// Segmenters to compare on the same recordings: `builtin` (the truck pipeline's
+    /// segment_bed) and/or plugin names (`bands`), each found like the plugin stage's `name:`
+    /// (BEDSCAN_PLUGIN_PATH, then next to this executable: build a shipped plugin first, e.g.
+    /// `cargo build --release -p bedscan-plugin-bands`).
+    #[arg(long, value_delimiter = ',', default_value = "builtin")]
+    pub segmenter: Vec<String>,
+    /// Override for the truck pipelines (or, with --calibration-accuracy, the calibration
+    /// pipeline), e.g. `--set corners.repark_omega_deg=2` (repeatable).
     #[arg(long = "set")]
     pub sets: Vec<String>,
+    /// Evaluate the calibration pipeline alone: the calibration scene over `--seeds` seeds x
+    /// both scanner modes x range bias 0 and `--bias-mm` (20 mm when 0), errors against the
+    /// truth next to the reported 1-sigma.
+    #[arg(long)]
+    pub calibration_accuracy: bool,
+    /// With --calibration-accuracy: the calibration scene.
+    #[arg(long, default_value = "pipelines/scenes/bay-calibration.yaml")]
+    pub calibration_scene: PathBuf,
+    /// With --calibration-accuracy: seeds 1..=N.
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
     /// Keep the simulated recordings here (default: a temporary directory).
     #[arg(long)]
     pub work: Option<PathBuf>,
@@ -52,6 +75,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), Failure> {
+    if args.calibration_accuracy {
+        return run_calibration_accuracy(args);
+    }
     let calibration = match args.calibration.as_str() {
         "pipeline" => CalibrationSource::Pipeline,
         "truth" => CalibrationSource::Truth,
@@ -69,18 +95,63 @@ pub fn run(args: Args) -> Result<(), Failure> {
         calibration,
         pipelines_dir: args.pipelines,
         truck_sets: args.sets,
+        segmenters: args.segmenter,
+        plugin_dirs: bedscan_pipeline::plugin_host::search_dirs(),
     };
-    let temp = tempfile::tempdir().map_err(|e| Failure::run(format!("cannot create a work directory: {e}")))?;
-    let work = args.work.unwrap_or_else(|| temp.path().to_path_buf());
+    let (_temp, work) = work_dir(args.work)?;
     let registry = bedscan_stages::builtin_registry();
     let evaluation = evaluate(&options, &registry, &work).map_err(Failure::invalid)?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&evaluation).map_err(Failure::run)?);
-    } else {
-        print!("{}", table(&evaluation));
+    print_as(args.json, &evaluation, table)?;
+    for seg in &evaluation.segmenters {
+        if seg.summary.failed > 0 {
+            return Err(Failure::run(format!(
+                "{}: {} of {} scenes gave no result",
+                seg.segmenter, seg.summary.failed, seg.summary.scenes
+            )));
+        }
     }
+    Ok(())
+}
+
+/// `--work DIR`, or a temporary directory (kept alive by the returned guard).
+fn work_dir(work: Option<PathBuf>) -> Result<(tempfile::TempDir, PathBuf), Failure> {
+    let temp = tempfile::tempdir()
+        .map_err(|e| Failure::run(format!("cannot create a work directory: {e}")))?;
+    let work = work.unwrap_or_else(|| temp.path().to_path_buf());
+    Ok((temp, work))
+}
+
+/// JSON with `--json`, else the text table.
+fn print_as<T: serde::Serialize>(json: bool, value: &T, text: fn(&T) -> String) -> Result<(), Failure> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(value).map_err(Failure::run)?);
+    } else {
+        print!("{}", text(value));
+    }
+    Ok(())
+}
+
+fn run_calibration_accuracy(args: Args) -> Result<(), Failure> {
+    let bias_mm = if args.bias_mm == 0.0 { 20.0 } else { args.bias_mm };
+    let options = CalibrationOptions {
+        scene: args.calibration_scene,
+        pipeline: args.pipelines.join("calibrate.yaml"),
+        modes: vec![Mode::Hz25Step025, Mode::Hz50Step05],
+        seeds: (1..=args.seeds).collect(),
+        biases_m: vec![0.0, bias_mm / 1000.0],
+        sigma_m: args.sigma_mm / 1000.0,
+        dust_fraction: args.dust_percent / 100.0,
+        sets: args.sets,
+    };
+    let (_temp, work) = work_dir(args.work)?;
+    let registry = bedscan_stages::builtin_registry();
+    let evaluation = evaluate_calibration(&options, &registry, &work).map_err(Failure::invalid)?;
+    print_as(args.json, &evaluation, calibration_table)?;
     if evaluation.summary.failed > 0 {
-        return Err(Failure::run(format!("{} of {} scenes gave no result", evaluation.summary.failed, evaluation.summary.scenes)));
+        return Err(Failure::run(format!(
+            "{} of {} calibration runs failed",
+            evaluation.summary.failed, evaluation.summary.runs
+        )));
     }
     Ok(())
 }
