@@ -6,8 +6,8 @@
 //! 2. Bed floor: among the dense height layers within `floor_height_m` of the ground, the one
 //!    covering the largest plan-view area (a cab roof can be denser, never larger). A floor
 //!    layer at the ground's height means the bed stands on the ground.
-//! 3. Heading: the principal axis of the floor points in plan view (of the board-height points
-//!    for a bed on the ground), when it is clearly elongated and within `max_yaw_deg` of
+//! 3. Heading: the principal axis of the floor's area in plan view (of the board-height points
+//!    for a bed on the ground; occupied 5 cm cells, so the sampling density does not pull it), when it is clearly elongated and within `max_yaw_deg` of
 //!    `cab_toward`; else `cab_toward` itself.
 //! 4. Walls, three passes: in the truck's frame (u forward, v left), for each side a 1 cm
 //!    histogram of the board-height points across that side; walking outward from inside the
@@ -16,7 +16,9 @@
 //!    wheels and the cab lie further out). A plane is fitted to the band around it; the
 //!    heading is then re-estimated from the four wall normals and the pass repeated.
 //! 5. Labels from the fitted planes: wall = within `wall_tolerance_m` of an inner face, inside the
-//!    bed and between the floor and `board_height_max_m`; floor = near the floor plane and
+//!    bed and between the floor and `board_height_max_m` (for a wall whose inner face the
+//!    sensor sees, with the sensor found from the points' ranges, its top surface is left out:
+//!    it would tilt the face); floor = near the floor plane and
 //!    inside the walls; cab = ahead of the front board above the floor; ground near the
 //!    ground layer; points labelled noise upstream stay noise. The five planes are returned.
 
@@ -96,6 +98,16 @@ pub struct Config {
     /// Thickest front board (metres): points further ahead of its inner face are the cab.
     #[serde(default = "d_board_thickness")]
     pub board_thickness_max_m: f64,
+    /// Height of a board's top zone below its top edge (metres). The top surface, as wide as
+    /// the board is thick, is spread vertically by the range noise (about 4 sigma here); for a
+    /// wall whose inner face the sensor sees (the sensor found from the points' ranges),
+    /// points in this zone outside the face are the top surface and are not labelled wall.
+    #[serde(default = "d_top_margin")]
+    pub top_margin_m: f64,
+    /// Fewest points a wall's label keeps when its top surface is dropped (see
+    /// `top_margin_m`): the downstream `bed_corners`' `min_points`.
+    #[serde(default = "d_wall_label_min")]
+    pub wall_label_min: usize,
     /// Fewest points a surface (ground, floor, each wall) may have.
     #[serde(default = "d_min_points")]
     pub min_points: usize,
@@ -128,6 +140,12 @@ fn d_wall_search() -> f64 {
 fn d_peak_share() -> f64 {
     0.1
 }
+fn d_top_margin() -> f64 {
+    0.05
+}
+fn d_wall_label_min() -> usize {
+    200
+}
 fn d_min_points() -> usize {
     30
 }
@@ -159,6 +177,7 @@ impl Segmenter for Bands {
             ("board_thickness_max_m", c.board_thickness_max_m),
             ("wall_search_m", c.wall_search_m),
             ("board_height_max_m", c.board_height_max_m),
+            ("top_margin_m", c.top_margin_m),
         ];
         for (name, v) in positive {
             if !(v > 0.0 && v.is_finite()) {
@@ -231,6 +250,48 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
     v[k]
 }
 
+/// The sensor's position in W from the points and their ranges (trilateration): every point
+/// p_i lies at range r_i from the sensor o, so `2 p_i . o - |o|^2 = |p_i|^2 - r_i^2` is linear
+/// in (o, |o|^2). The optical centre circles the rotation axis at r ~ 17 mm, so this is the
+/// rotation centre to about that, enough to tell which side of a wall the sensor is on.
+/// `None` without ranges or when the points do not determine it.
+fn sensor_position(cloud: &CloudView<'_>, indices: &[u32]) -> Option<Vector3<f64>> {
+    let range = cloud.range_m?;
+    // A few thousand points spread over the region determine four unknowns plenty.
+    let step = (indices.len() / 4000).max(1);
+    let mut ata = nalgebra::Matrix4::<f64>::zeros();
+    let mut atb = nalgebra::Vector4::<f64>::zeros();
+    // Centred on the first point: keeps the normal equations well conditioned far from W's
+    // origin.
+    let first = *indices.first()? as usize;
+    let base = Vector3::new(
+        cloud.x[first] as f64,
+        cloud.y[first] as f64,
+        cloud.z[first] as f64,
+    );
+    let mut count = 0;
+    for &i in indices.iter().step_by(step) {
+        let i = i as usize;
+        let r = range[i] as f64;
+        if r.is_nan() || r <= 0.0 {
+            continue;
+        }
+        let p = Vector3::new(cloud.x[i] as f64, cloud.y[i] as f64, cloud.z[i] as f64) - base;
+        let a = nalgebra::Vector4::new(2.0 * p.x, 2.0 * p.y, 2.0 * p.z, -1.0);
+        ata += a * a.transpose();
+        atb += a * (p.norm_squared() - r * r);
+        count += 1;
+    }
+    if count < 10 {
+        return None;
+    }
+    let x = ata.cholesky()?.solve(&atb);
+    let o = Vector3::new(x[0], x[1], x[2]);
+    // The fourth unknown must agree with |o|^2 (relative to `base`), else the ranges do not
+    // belong to these points (e.g. a cloud whose ranges were not carried through).
+    ((x[3] - o.norm_squared()).abs() < 0.05 * o.norm_squared().max(1.0)).then_some(o + base)
+}
+
 /// An inner wall: its label, its fitted plane with the normal pointing into the bed.
 #[derive(Clone, Debug)]
 struct Wall {
@@ -238,6 +299,10 @@ struct Wall {
     normal: Vector3<f64>,
     offset: f64,
     fit: PlaneFit,
+    /// Robust top of the band's points (z, metres): the board's top edge.
+    top_z: f64,
+    /// Too few inner-face points for a fit: the plane follows the heading.
+    from_heading: bool,
 }
 
 impl Wall {
@@ -245,6 +310,19 @@ impl Wall {
     fn inside(&self, p: &Vector3<f64>) -> f64 {
         self.normal.dot(p) - self.offset
     }
+}
+
+/// What a wall's label holds of the board's top surface (the points within `top_margin_m` of
+/// its top edge, outside the inner face).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Top {
+    /// None: the sensor sees the inner face, and the top beside it would tilt the face.
+    Drop,
+    /// Its part next to the face (half the wall tolerance): the sensor position is unknown.
+    Edge,
+    /// All of it (up to `board_thickness_max_m`): the sensor sees only the top, and the wall
+    /// is measured at the top's inner edge.
+    Whole,
 }
 
 /// The four sides in the truck frame: label, which coordinate (0 = u, 1 = v), outward sign.
@@ -354,10 +432,25 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
     let mut forward = axis;
     let shape: &[u32] = if on_ground { &board } else { &floor_pts };
     if shape.len() >= c.min_points {
-        let mean = shape.iter().map(|&i| xy(i)).sum::<Vector2<f64>>() / shape.len() as f64;
-        let cov = shape
+        // The shape's area, not its points: the sampling density varies a lot over a floor
+        // (dense near the sensor, shadowed behind boards), which would pull the axis of the
+        // points. Each occupied 5 cm cell counts once.
+        const CELL: f64 = 0.05;
+        let cells: HashSet<(i64, i64)> = shape
             .iter()
-            .map(|&i| (xy(i) - mean) * (xy(i) - mean).transpose())
+            .map(|&i| {
+                let p = xy(i) / CELL;
+                (p.x.floor() as i64, p.y.floor() as i64)
+            })
+            .collect();
+        let centres: Vec<Vector2<f64>> = cells
+            .iter()
+            .map(|&(a, b)| Vector2::new(a as f64 + 0.5, b as f64 + 0.5) * CELL)
+            .collect();
+        let mean = centres.iter().sum::<Vector2<f64>>() / centres.len() as f64;
+        let cov = centres
+            .iter()
+            .map(|q| (q - mean) * (q - mean).transpose())
             .sum::<Matrix2<f64>>();
         let eig = SymmetricEigen::new(cov);
         let (major, minor) = if eig.eigenvalues[0] > eig.eigenvalues[1] {
@@ -406,10 +499,12 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             } else {
                 -ext[coord][0]
             };
+            // Never past the bed's centre, though: beyond it lies the opposite wall (a
+            // `wall_search_m` longer than half the bed's width would find that one).
             let start = if on_ground {
                 sign * centre[coord]
             } else {
-                edge - c.wall_search_m
+                (edge - c.wall_search_m).max(sign * centre[coord])
             };
             let end = edge + c.wall_search_m;
             // Clear of the perpendicular boards, whose points would add a baseline.
@@ -457,10 +552,41 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             // The board's top surface sticks out of the face by its thickness: leave the top
             // few centimetres out of the fit so they cannot tilt it.
             let top = percentile(&mut pts.iter().map(|p| p.z).collect::<Vec<_>>(), 0.98);
-            let pts: Vec<Vector3<f64>> = pts.into_iter().filter(|p| p.z < top - 0.03).collect();
-            let fit = fit_plane(pts.iter().copied()).filter(|f| f.count >= c.min_points).ok_or_else(|| {
-                format!("{name}: only {} points in its band, too few to fit a plane (option `min_points`)", pts.len())
-            })?;
+            let face: Vec<Vector3<f64>> =
+                pts.iter().copied().filter(|p| p.z < top - 0.03).collect();
+            // A board the sensor sees only from above (from outside the bed) has hardly any
+            // inner-face points: its band is its top. Its plane is then the vertical one at
+            // the face found in the histogram, across the heading (boards stand
+            // perpendicular to the floor), and it does not vote on the heading.
+            let (fit, from_heading) = match fit_plane(face.iter().copied())
+                .filter(|f| f.count >= c.min_points)
+            {
+                Some(fit) => (fit, false),
+                None if pts.len() >= c.min_points => {
+                    let outward = match coord {
+                        0 => forward * sign,
+                        _ => left * sign,
+                    };
+                    let normal = Vector3::new(outward.x, outward.y, 0.0);
+                    let centroid = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+                    let along = Vector3::z().cross(&normal);
+                    let fit = PlaneFit {
+                        normal,
+                        offset: s_face,
+                        centroid,
+                        eigenvalues: [0.0; 3],
+                        eigenvectors: [normal, along, Vector3::z()],
+                        count: pts.len(),
+                    };
+                    (fit, true)
+                }
+                None => {
+                    return Err(format!(
+                        "{name}: only {} points in its band, too few to fit a plane (option `min_points`)",
+                        pts.len()
+                    ))
+                }
+            };
             // Inward normal: toward the bed's centre.
             let centre_w = forward * centre[0] + left * centre[1];
             let centre3 = Vector3::new(centre_w.x, centre_w.y, floor_z);
@@ -474,12 +600,14 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                 normal: fit.normal * flip,
                 offset: fit.offset * flip,
                 fit,
+                top_z: top,
+                from_heading,
             });
         }
         // Heading from the wall normals: the front wall's inward normal points backward, the
         // left one to the right, and so on.
         let mut dir = Vector2::zeros();
-        for w in &found {
+        for w in found.iter().filter(|w| !w.from_heading) {
             let nh = Vector2::new(w.normal.x, w.normal.y);
             let f = match w.label {
                 label::WALL_FRONT => -nh,
@@ -516,59 +644,96 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
         .expect("four walls")
         .clone();
 
-    let labels: Vec<u8> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            if noise(i) {
-                return label::NOISE;
-            }
-            let p = point(i);
-            let height = floor_n.dot(&p) - floor_o;
-            let near_ground = (p.z - ground_z).abs() < c.ground_tolerance_m;
-            if !in_region(&p) {
-                return if near_ground {
-                    label::GROUND
-                } else {
-                    label::OTHER
-                };
-            }
-            let d: Vec<f64> = walls.iter().map(|w| w.inside(&p)).collect();
-            let in_bed = d.iter().all(|&v| v > -c.wall_tolerance_m);
-            if in_bed && height > c.floor_tolerance_m && height < c.board_height_max_m {
-                let (k, dk) = d
-                    .iter()
-                    .enumerate()
-                    .min_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-                    .expect("four walls");
-                // Narrower outside the face: the board's top surface starts there and would
-                // tilt a plane fitted to the labels.
-                if *dk > -0.5 * c.wall_tolerance_m && *dk < c.wall_tolerance_m {
-                    return walls[k].label;
+    // `tops[k]`: what of wall k's top surface its label holds (see below).
+    let label_all = |tops: &[Top]| -> Vec<u8> {
+        (0..n)
+            .into_par_iter()
+            .map(|i| {
+                if noise(i) {
+                    return label::NOISE;
                 }
-            }
-            if in_bed
-                && d.iter().all(|&v| v > c.wall_tolerance_m)
-                && height.abs() < c.floor_tolerance_m
-            {
-                return label::BED_FLOOR;
-            }
-            if near_ground && !(on_ground && in_bed) {
-                return label::GROUND;
-            }
-            // Ahead of the front board, between the side boards, above the floor: the cab.
-            let sides_ok = walls
-                .iter()
-                .filter(|w| w.label == label::WALL_LEFT || w.label == label::WALL_RIGHT)
-                .all(|w| w.inside(&p) > -0.3);
-            if front.inside(&p) < -c.board_thickness_max_m
-                && sides_ok
-                && height > c.floor_tolerance_m
-            {
-                return label::CAB;
-            }
-            label::OTHER
+                let p = point(i);
+                let height = floor_n.dot(&p) - floor_o;
+                let near_ground = (p.z - ground_z).abs() < c.ground_tolerance_m;
+                if !in_region(&p) {
+                    return if near_ground {
+                        label::GROUND
+                    } else {
+                        label::OTHER
+                    };
+                }
+                let d: Vec<f64> = walls.iter().map(|w| w.inside(&p)).collect();
+                let in_bed = d.iter().all(|&v| v > -c.wall_tolerance_m);
+                if in_bed && height > c.floor_tolerance_m && height < c.board_height_max_m {
+                    let (k, dk) = d
+                        .iter()
+                        .enumerate()
+                        .min_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                        .expect("four walls");
+                    // Narrower outside the face: the outer face lies beyond it. The board's top
+                    // surface also starts there; where it is dropped, near the top edge only the
+                    // inner side of the face counts.
+                    let top_zone = p.z > walls[k].top_z - c.top_margin_m;
+                    let outward = match tops[k] {
+                        Top::Drop if top_zone => 0.0,
+                        Top::Whole if top_zone => c.board_thickness_max_m,
+                        _ => 0.5 * c.wall_tolerance_m,
+                    };
+                    if *dk > -outward && *dk < c.wall_tolerance_m {
+                        return walls[k].label;
+                    }
+                }
+                if in_bed
+                    && d.iter().all(|&v| v > c.wall_tolerance_m)
+                    && height.abs() < c.floor_tolerance_m
+                {
+                    return label::BED_FLOOR;
+                }
+                if near_ground && !(on_ground && in_bed) {
+                    return label::GROUND;
+                }
+                // Ahead of the front board, between the side boards, above the floor: the cab.
+                let sides_ok = walls
+                    .iter()
+                    .filter(|w| w.label == label::WALL_LEFT || w.label == label::WALL_RIGHT)
+                    .all(|w| w.inside(&p) > -0.3);
+                if front.inside(&p) < -c.board_thickness_max_m
+                    && sides_ok
+                    && height > c.floor_tolerance_m
+                {
+                    return label::CAB;
+                }
+                label::OTHER
+            })
+            .collect()
+    };
+    // A wall whose inner face the sensor sees (the sensor is on the bed's side of it): its top
+    // surface beside the face would tilt a face fitted to the labels, so it is dropped, as
+    // long as the wall keeps `wall_label_min` points (a face seen at grazing incidence can be
+    // mostly top). A wall seen only from above is measured at its top and keeps it. Without
+    // ranges the sensor is unknown and every top is kept.
+    let sensor = sensor_position(cloud, &region);
+    let mut tops: Vec<Top> = walls
+        .iter()
+        .map(|w| match sensor.map(|o| w.inside(&o)) {
+            Some(d) if d > c.wall_tolerance_m => Top::Drop,
+            Some(d) if d < -c.wall_tolerance_m => Top::Whole,
+            _ => Top::Edge,
         })
         .collect();
+    let mut labels = label_all(&tops);
+    let mut short = false;
+    for (k, w) in walls.iter().enumerate() {
+        if tops[k] == Top::Drop
+            && labels.iter().filter(|&&l| l == w.label).count() < c.wall_label_min
+        {
+            tops[k] = Top::Edge;
+            short = true;
+        }
+    }
+    if short {
+        labels = label_all(&tops);
+    }
 
     let plane = |fit: &PlaneFit, normal: Vector3<f64>, offset: f64, l: u8| {
         Plane::new(
@@ -587,4 +752,45 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
             .map(|w| plane(&w.fit, w.normal, w.offset, w.label)),
     );
     Ok(Output { labels, planes })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Points on a few planes around a known sensor, with noisy ranges.
+    #[test]
+    fn the_sensor_is_found_from_the_ranges() {
+        use rand::{RngExt, SeedableRng};
+        let sensor = Vector3::new(3.2, 6.5, 6.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (mut x, mut y, mut z, mut r) = (vec![], vec![], vec![], vec![]);
+        for _ in 0..20000 {
+            // The ground and a wall, seen from the sensor.
+            let p = if rng.random_bool(0.8) {
+                Vector3::new(
+                    rng.random_range(-2.0..8.0),
+                    rng.random_range(0.0..14.0),
+                    0.0,
+                )
+            } else {
+                Vector3::new(1.0, rng.random_range(2.0..8.0), rng.random_range(0.5..1.5))
+            };
+            let noise: f64 = rng.random_range(-0.02..0.02);
+            x.push(p.x as f32);
+            y.push(p.y as f32);
+            z.push(p.z as f32);
+            r.push(((p - sensor).norm() + noise) as f32);
+        }
+        let indices: Vec<u32> = (0..x.len() as u32).collect();
+        let mut cloud = CloudView::from_xyz(Frame::World, &x, &y, &z);
+        assert!(sensor_position(&cloud, &indices).is_none(), "no ranges");
+        cloud.range_m = Some(&r);
+        let found = sensor_position(&cloud, &indices).unwrap();
+        assert!((found - sensor).norm() < 0.01, "{found:?}");
+        // Ranges that do not belong to the points are refused, not trusted.
+        let wrong: Vec<f32> = r.iter().map(|v| v * 0.5).collect();
+        cloud.range_m = Some(&wrong);
+        assert!(sensor_position(&cloud, &indices).is_none());
+    }
 }

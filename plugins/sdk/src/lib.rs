@@ -45,8 +45,9 @@ pub use abi::Plane;
 pub type Error = Box<dyn std::error::Error + Send + Sync>;
 
 /// The frame of the cloud (bedscan's frames.md).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Frame {
+    #[default]
     Unknown,
     /// L: the scanner's own frame.
     Lidar,
@@ -76,8 +77,9 @@ impl Frame {
 }
 
 /// The host's cloud, borrowed for one `segment` call. Columns hold one value per point;
-/// optional ones are `None` when the cloud does not carry the attribute.
-#[derive(Clone, Copy, Debug)]
+/// optional ones are `None` when the cloud does not carry the attribute. The default is an
+/// empty cloud.
+#[derive(Clone, Copy, Debug, Default)]
 pub struct CloudView<'a> {
     pub frame: Frame,
     pub x: &'a [f32],
@@ -97,7 +99,18 @@ pub struct CloudView<'a> {
     pub planes: &'a [Plane],
 }
 
-impl CloudView<'_> {
+impl<'a> CloudView<'a> {
+    /// A view of bare coordinates, every optional column absent (for a plugin's own tests).
+    pub fn from_xyz(frame: Frame, x: &'a [f32], y: &'a [f32], z: &'a [f32]) -> Self {
+        CloudView {
+            frame,
+            x,
+            y,
+            z,
+            ..Default::default()
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.x.len()
     }
