@@ -38,18 +38,28 @@ fn read_las(path: &str) -> Loaded {
     }
 }
 
-/// Runs `f` `reps` times; (median, min) seconds and the last result.
-fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> (f64, f64, R) {
+mod common;
+
+/// Runs `f` `reps` times; (median, min, mean CPU) seconds and the last result. CPU time over
+/// all threads, divided by the thread count, is what a run would take on idle cores.
+fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> (f64, f64, f64, R) {
     let mut times = vec![];
     let mut last = None;
+    let cpu0 = common::cpu_seconds().unwrap_or(f64::NAN);
     for _ in 0..reps {
         let t = Instant::now();
         let r = f();
         times.push(t.elapsed().as_secs_f64());
         last = Some(r);
     }
+    let cpu = (common::cpu_seconds().unwrap_or(f64::NAN) - cpu0) / reps as f64;
     times.sort_by(f64::total_cmp);
-    (times[times.len() / 2], times[0], last.expect("reps >= 1"))
+    (
+        times[times.len() / 2],
+        times[0],
+        cpu,
+        last.expect("reps >= 1"),
+    )
 }
 
 fn main() {
@@ -72,10 +82,10 @@ fn main() {
         t.elapsed().as_secs_f64(),
         rayon::current_num_threads()
     );
-    println!("operation\tmedian_s\tmin_s\tpoints_in\tpoints_out\tnote");
+    println!("operation\tmedian_s\tmin_s\tcpu_s\tpoints_in\tpoints_out\tnote");
 
     let params = sor::SorParams { k, std_ratio };
-    let (med, min, res) = time(reps, || {
+    let (med, min, cpu, res) = time(reps, || {
         sor::statistical_outliers(cloud, &params).expect("sor")
     });
     let truth_out = loaded.truth_label.iter().filter(|&&l| l == 9).count();
@@ -86,7 +96,7 @@ fn main() {
         .filter(|(&k, &l)| !k && l == 9)
         .count();
     println!(
-        "sor k={k} std={std_ratio}\t{med:.3}\t{min:.3}\t{}\t{}\tthreshold {:.6} m, {} unique positions; removed {removed_truth} of {truth_out} true outliers",
+        "sor k={k} std={std_ratio}\t{med:.3}\t{min:.3}\t{cpu:.2}\t{}\t{}\tthreshold {:.6} m, {} unique positions; removed {removed_truth} of {truth_out} true outliers",
         cloud.len(), res.inliers(), res.threshold, res.unique_positions
     );
 
@@ -97,7 +107,7 @@ fn main() {
             confidence,
             ..ransac_planes::RansacParams::new(thr)
         };
-        let (med, min, found) = time(reps, || {
+        let (med, min, cpu, found) = time(reps, || {
             ransac_planes::extract(cloud, &params).expect("ransac")
         });
         let plane = &found.planes.planes[0];
@@ -110,7 +120,7 @@ fn main() {
             .count();
         let n = plane.normal;
         println!(
-            "plane thr={thr} it={iterations} confidence={confidence}\t{med:.3}\t{min:.3}\t{}\t{}\t{} iterations; model [{:.6}, {:.6}, {:.6}, {:.6}], rms {:.4} m; {ground_in} of {truth_ground} ground points",
+            "plane thr={thr} it={iterations} confidence={confidence}\t{med:.3}\t{min:.3}\t{cpu:.2}\t{}\t{}\t{} iterations; model [{:.6}, {:.6}, {:.6}, {:.6}], rms {:.4} m; {ground_in} of {truth_ground} ground points",
             cloud.len(), plane.inliers, found.searches[0].iterations, n.x, n.y, n.z, -plane.offset, plane.rms_m
         );
     }
@@ -139,11 +149,11 @@ fn main() {
             min: [b[0], b[1], b[2]].into(),
             max: [b[3], b[4], b[5]].into(),
         };
-        let (med, min, out) = time(reps, || {
+        let (med, min, cpu, out) = time(reps, || {
             cloud.filter(&crop::crop_mask(cloud, &region, false))
         });
         println!(
-            "crop aabb inclusive\t{med:.3}\t{min:.3}\t{}\t{}\t{} (mask + gather of every column)",
+            "crop aabb inclusive\t{med:.3}\t{min:.3}\t{cpu:.2}\t{}\t{}\t{} (mask + gather of every column)",
             cloud.len(),
             out.len(),
             region.describe()

@@ -13,6 +13,9 @@ use bedscan_stages::transform::transform_cloud;
 use criterion::{criterion_group, Criterion};
 use nalgebra::{Matrix4, Vector3};
 
+mod common;
+use common::cpu_seconds;
+
 const SCANS: usize = 625;
 const BEAMS: usize = 1081;
 
@@ -90,16 +93,6 @@ fn bench(c: &mut Criterion) {
         }
     }
     group.finish();
-}
-
-/// CPU seconds (user + system, all threads) used by this process so far, from
-/// /proc/self/stat. On a shared machine wall time mostly measures the neighbours; CPU time
-/// divided by the 2 cores is what the chain would take alone.
-fn cpu_seconds() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    let fields: Vec<&str> = stat.rsplit(") ").next()?.split(' ').collect();
-    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
-    Some(ticks / 100.0)
 }
 
 /// `BEDSCAN_BENCH_CPU=1 cargo bench -p bedscan-stages --bench scanner_input`: CPU time per

@@ -16,8 +16,10 @@
 //! - CloudCompare `-SOR`: knn `k + 1`, but it uses the population standard deviation.
 //!
 //! **Exactness and ties.** Distances are computed in f64 from the stored f32 coordinates
-//! (`sqrt(dx² + dy² + dz²)`, summed over axes in x, y, z order); the kd-tree uses the same
-//! f64 arithmetic, so the neighbour distances equal a brute-force search bit for bit. When
+//! (`sqrt(dx² + dy² + dz²)`, summed over axes in x, y, z order), so the neighbour distances
+//! equal a brute-force search bit for bit. The kd-tree and a vectorised prefilter only
+//! choose candidates, in f32, with margins (1e-5 relative) far above f32 rounding, so no true
+//! neighbour is ever left out. When
 //! several candidates are at exactly the same distance from a point, which of them is "the
 //! k-th neighbour" is arbitrary, but the *multiset* of the k smallest distances is not, and the
 //! mean depends only on that multiset: the result is the brute-force result whatever the tie
@@ -31,6 +33,12 @@
 //! other positions with their multiplicities, which is exactly the brute-force multiset.
 //! Positions are also put in Morton (Z-curve) order, so consecutive queries touch the same
 //! tree leaves and stay in cache.
+//!
+//! **Speed.** The Morton order is cut into the leaves of an implicit octree (at most 64
+//! positions each). One k-nearest query and one radius query at a leaf's centre give a
+//! candidate set that holds the neighbours of every point of the leaf (see `block_means`),
+//! so the tree is descended about twice per 25 points instead of once per point; each point
+//! then picks its neighbours among the candidates by brute force.
 
 use std::num::NonZeroUsize;
 
@@ -203,14 +211,22 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
 /// Most positions answered from one candidate set (an implicit octree leaf).
 const MAX_BLOCK: usize = 64;
 
+/// A leaf is halved when its radius exceeds this many times the neighbourhood radius at its
+/// centre. A wider leaf has a larger candidate set, but every halving costs two more tree
+/// descents, which are dearer than a few more (vectorised) candidates: on the peers'
+/// 1,000,000-point cloud, 1 gave 400k descents and 4 gave 80k and 40% less time.
+const SPLIT_RATIO: f64 = 4.0;
+
 /// Reusable buffers of one worker.
 struct Scratch {
-    query: kiddo::QueryScratch<kiddo::Eytzinger, f64, 3>,
+    query: kiddo::QueryScratch<kiddo::Eytzinger, f32, 3>,
     /// Candidate coordinates of the current block (structure of arrays) and positions.
     cand: [Vec<f32>; 3],
     cand_item: Vec<u32>,
     /// f32 squared distances from one point to every candidate (a vectorisable prefilter).
     coarse: Vec<f32>,
+    /// Indices into the candidates that pass the f32 prefilter.
+    passing: Vec<u32>,
     /// (squared distance, position) of the candidates close enough to one point.
     near: Vec<(f64, u32)>,
 }
@@ -282,29 +298,25 @@ fn block_means(
     let query_len = NonZeroUsize::new(query_len).expect("query_len >= 1");
     let found = tree
         .query(&centre)
-        .nearest_n::<SquaredEuclidean<f64>>(query_len)
+        .nearest_n::<SquaredEuclidean<f32>>(query_len)
         .with_scratch(&mut scratch.query)
         .execute();
-    let r = found.last().expect("non-empty tree").distance.sqrt();
-    if end - start == 1 {
-        // A single position is its own centre: these are its nearest.
-        let near: Vec<(f64, u32)> = found.iter().map(|f| (f.distance, f.item)).collect();
-        out.push(mean_of_nearest(&near, start, &unique.multiplicity, k));
-        return;
-    }
-    if rho > r {
-        // A leaf spread wider than its neighbourhoods (sparse regions, outliers) would have
-        // a candidate set far larger than needed: halve it.
+    // The tree works in f32: its distances are within a few 1e-7 (relative) of the exact
+    // ones, which the margins below (1e-5) cover.
+    let r = (found.last().expect("non-empty tree").distance as f64).sqrt();
+    if rho > SPLIT_RATIO * r {
+        // A leaf spread much wider than its neighbourhoods (sparse regions, outliers) would
+        // have a candidate set far larger than needed: halve it.
         let mid = start + (end - start) / 2;
         block_means(tree, unique, (start, mid), scratch, query_len.get(), k, out);
         block_means(tree, unique, (mid, end), scratch, query_len.get(), k, out);
         return;
     }
     // The margins cover rounding in the distances; a larger candidate set is still exact.
-    let radius = (r + 2.0 * rho) * (1.0 + 1e-6) + 1e-9;
+    let radius = (r + 2.0 * rho) * (1.0 + 1e-5) + 1e-9;
     let candidates = tree
         .query(&centre)
-        .within::<SquaredEuclidean<f64>>(radius * radius)
+        .within::<SquaredEuclidean<f32>>((radius * radius) as f32)
         .unsorted()
         .with_scratch(&mut scratch.query)
         .execute();
@@ -319,9 +331,17 @@ fn block_means(
         }
         scratch.cand_item.push(c.item);
     }
-    out.extend(block.iter().enumerate().map(|(offset, p)| {
+    // The previous point of the leaf and the distance to its query_len-th nearest: p has
+    // query_len positions within that distance + |p - previous| too. Consecutive points in
+    // Morton order are close, so this bound is usually far tighter than r + |p - c|.
+    let mut previous: Option<(&[f32; 3], f64)> = None;
+    for (offset, p) in block.iter().enumerate() {
         // p's query_len nearest are within r + |p - c| of p (see above): skip the rest.
-        let bound = (r + squared_distance(&centre, p).sqrt()) * (1.0 + 1e-6) + 1e-9;
+        let mut bound = r + squared_distance(&centre, p).sqrt();
+        if let Some((q, d)) = previous {
+            bound = bound.min(d + squared_distance(p, q).sqrt());
+        }
+        let bound = bound * (1.0 + 1e-5) + 1e-9;
         let bound2 = bound * bound;
         // f32 distances first (vectorised); their relative error is far below the margin
         // of the f32 bound, and the candidates that pass get the exact f64 distance.
@@ -335,14 +355,20 @@ fn block_means(
                 dx * dx + dy * dy + dz * dz
             }));
         let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
-        scratch.near.clear();
+        // Indices of the candidates that pass, written without a branch (few pass).
+        let passing = &mut scratch.passing;
+        passing.resize(scratch.coarse.len(), 0);
+        let mut count = 0;
         for (j, &d2) in scratch.coarse.iter().enumerate() {
-            if d2 <= coarse_bound2 {
-                let q = [cx[j], cy[j], cz[j]];
-                let exact = squared_distance(p, &q);
-                if exact <= bound2 {
-                    scratch.near.push((exact, scratch.cand_item[j]));
-                }
+            passing[count] = j as u32;
+            count += (d2 <= coarse_bound2) as usize;
+        }
+        scratch.near.clear();
+        for &j in &passing[..count] {
+            let j = j as usize;
+            let exact = squared_distance(p, &[cx[j], cy[j], cz[j]]);
+            if exact <= bound2 {
+                scratch.near.push((exact, scratch.cand_item[j]));
             }
         }
         debug_assert!(scratch.near.len() >= query_len.get());
@@ -352,8 +378,14 @@ fn block_means(
             near.truncate(query_len.get());
         }
         near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        mean_of_nearest(near, start + offset, &unique.multiplicity, k)
-    }));
+        previous = Some((p, near[query_len.get() - 1].0.sqrt()));
+        out.push(mean_of_nearest(
+            near,
+            start + offset,
+            &unique.multiplicity,
+            k,
+        ));
+    }
 }
 
 /// Mean distance from position `u` to its `k` nearest neighbours, given the positions nearest
@@ -410,10 +442,11 @@ pub fn mean_neighbour_distances(
         .par_iter()
         .map_init(
             || Scratch {
-                query: tree.create_scratch::<SquaredEuclidean<f64>>(),
+                query: tree.create_scratch::<SquaredEuclidean<f32>>(),
                 cand: [vec![], vec![], vec![]],
                 cand_item: vec![],
                 coarse: vec![],
+                passing: vec![],
                 near: vec![],
             },
             |scratch, &block| {
