@@ -139,3 +139,124 @@ fn graph_render_needs_a_known_extension_and_uses_graphviz_when_present() {
         assert!(!svg.exists());
     }
 }
+
+/// `bedscan run pipelines/inspect.yaml` with `--set`, returning the report and the LAS dump.
+fn inspect(dir: &Path, sets: &[String]) -> (serde_json::Value, bedscan_pipeline::PointCloud) {
+    let pipeline = Path::new(env!("CARGO_MANIFEST_DIR")).join("../pipelines/inspect.yaml");
+    let las = dir.join("inspect.las");
+    let mut args = vec!["run".to_string(), pipeline.display().to_string()];
+    for set in sets
+        .iter()
+        .cloned()
+        .chain([format!("out_las={}", las.display())])
+    {
+        args.extend(["--set".to_string(), set]);
+    }
+    args.extend(["--out".to_string(), "report".to_string()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (code, stdout, stderr) = bedscan(&args, dir);
+    assert_eq!(code, 0, "{stdout}{stderr}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/report.json")).unwrap())
+            .unwrap();
+    let cloud = bedscan_pipeline::las::read_las(&las).unwrap();
+    (report, cloud)
+}
+
+/// The summary of stage `id` in a report.
+fn stage_summary<'a>(report: &'a serde_json::Value, id: &str) -> &'a serde_json::Value {
+    let stages = report["stages"].as_array().unwrap();
+    &stages.iter().find(|s| s["id"] == id).unwrap()["summary"]
+}
+
+#[test]
+fn inspect_a_simulated_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    // The paper's lab scene, shortened to a 0.3 s sweep (8 telegrams of 1081 beams).
+    let scene =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../pipelines/scenes/paper-lab-foam-bed.yaml");
+    let text = std::fs::read_to_string(scene)
+        .unwrap()
+        .replace("end_angle_deg: 180.0", "duration_s: 0.3");
+    std::fs::write(dir.path().join("scene.yaml"), text).unwrap();
+    let (code, stdout, stderr) = bedscan(&["simulate", "scene.yaml", "--out", "sim"], dir.path());
+    assert_eq!(code, 0, "{stdout}{stderr}");
+    let sim = dir.path().join("sim");
+    let truth: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(sim.join("truth.json")).unwrap()).unwrap();
+    let (report, las) = inspect(
+        dir.path(),
+        &[
+            format!("capture={}", sim.join("capture.cola").display()),
+            format!("encoder={}", sim.join("encoder.csv").display()),
+        ],
+    );
+    let decode = stage_summary(&report, "decode");
+    let counts = &truth["counts"];
+    assert_eq!(decode["scans"], counts["telegrams"]);
+    assert_eq!(
+        decode["telegrams_by_name"]["sSN LMDscandata"],
+        counts["telegrams"]
+    );
+    assert_eq!(decode["beams"], counts["beams"]);
+    assert_eq!(decode["points"], counts["echoes"]);
+    assert_eq!(
+        decode["zero_ranges"].as_u64().unwrap(),
+        counts["beams"].as_u64().unwrap() - counts["echoes"].as_u64().unwrap()
+    );
+    for clean in ["duplicates", "dropped", "scan_counter_gaps", "time_wraps"] {
+        assert_eq!(decode[clean], 0, "{clean}");
+    }
+    let deskew = stage_summary(&report, "deskew");
+    assert_eq!(deskew["alpha_source"], "encoder_log");
+    assert_eq!(las.len() as u64, deskew["points"].as_u64().unwrap());
+    assert!(las.len() as u64 > counts["echoes"].as_u64().unwrap() * 9 / 10);
+    assert_eq!(las.frame, bedscan_pipeline::Frame::Rotation);
+    assert!(las.alpha_deg.is_some() && las.range_m.is_some());
+}
+
+#[test]
+fn inspect_a_real_recording() {
+    // The LMS111 recording of ../shared/data/sick (SOURCES.md): 175 scan telegrams, 3 of them
+    // retransmitted duplicates, 541 beams each, no zero ranges, scan counter 4..175; no
+    // encoder, so a standing scanner (rate 0).
+    let dir = tempfile::tempdir().unwrap();
+    // Where sick/tests/recordings.rs finds them: $BEDSCAN_SICK_DATA, else beside the
+    // repository, else /work/shared.
+    let beside = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/sick");
+    let data = match std::env::var("BEDSCAN_SICK_DATA") {
+        Ok(d) => d.into(),
+        Err(_) if beside.is_dir() => beside,
+        Err(_) => "/work/shared/data/sick".into(),
+    };
+    let capture = data.join("20210302_lms111.pcapng.json");
+    let (report, las) = inspect(
+        dir.path(),
+        &[
+            format!("capture={}", capture.display()),
+            "rate_deg_s=0".to_string(),
+        ],
+    );
+    let decode = stage_summary(&report, "decode");
+    assert_eq!(decode["telegrams_by_name"]["sSN LMDscandata"], 175);
+    assert_eq!(decode["telegrams_by_name"]["sSN LIDoutputstate"], 1);
+    assert_eq!(decode["duplicates"], 3);
+    assert_eq!(decode["scans"], 172);
+    assert_eq!(decode["beams"], 172 * 541);
+    assert_eq!(decode["zero_ranges"], 0);
+    assert_eq!(decode["scan_counter_gaps"], 0);
+    assert_eq!(decode["dropped"], 0);
+    assert_eq!(decode["dialect"], "cola-b");
+    let deskew = stage_summary(&report, "deskew");
+    assert_eq!(deskew["alpha_source"], "constant_rate");
+    assert_eq!(las.len(), 172 * 541);
+    // Ranges 62..1841 mm (SOURCES.md), in the LAS dump as in the telegrams.
+    let r = las.range_m.as_ref().unwrap();
+    let (lo, hi) = r
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    assert!(
+        (lo - 0.062).abs() < 1e-6 && (hi - 1.841).abs() < 1e-6,
+        "{lo} {hi}"
+    );
+}
