@@ -50,6 +50,9 @@ stages:
     type: calibrate_321
     inputs: [planes]
     output: ${calibration}
+    # Range error = offset + slope x (beam angle - 90 deg), both estimated from this sweep
+    # (the ground spans the whole fan) and subtracted by every truck pipeline's deskew.
+    estimate_range_slope: true
     # Hints are optional: without them the ground is the plane normal to the rotation axis and
     # the right-hand rule orders the two boards. Give both to pin the boards explicitly:
     #   board_x_hint: [1, 0, 0]

@@ -24,8 +24,10 @@ pub struct CalibrationOptions {
     pub pipeline: PathBuf,
     pub modes: Vec<Mode>,
     pub seeds: Vec<u64>,
-    /// Constant range biases of the scanner, metres (the slope is set to 0).
+    /// Constant range biases of the scanner, metres.
     pub biases_m: Vec<f64>,
+    /// The scanner's range error per degree of SICK angle from 90 deg, metres (every run).
+    pub bias_slope_m_per_deg: f64,
     pub sigma_m: f64,
     pub dust_fraction: f64,
     /// Extra `--set` overrides for the calibration pipeline.
@@ -46,6 +48,8 @@ pub struct CalibrationRun {
     pub origin_err_mm: f64,
     /// |range offset estimated - true bias|, millimetres.
     pub offset_err_mm: f64,
+    /// The estimated range error slope, mm per degree (0 when not estimated).
+    pub slope_mm_per_deg: f64,
     /// The reported 1-sigma of the rotation angle, degrees: sqrt((sx^2 + sy^2 + sz^2) / 2)
     /// from the three axes' direction sigmas (a small rotation by t moves the three axes by a
     /// total squared angle of 2 t^2).
@@ -75,6 +79,7 @@ pub struct CalibrationEvaluation {
     pub scene: PathBuf,
     pub sigma_m: f64,
     pub dust_fraction: f64,
+    pub bias_slope_m_per_deg: f64,
     pub runs: Vec<CalibrationRun>,
     pub summary: CalibrationSummary,
 }
@@ -93,7 +98,7 @@ fn scene_for(base: &Scene, mode: Mode, seed: u64, bias_m: f64, o: &CalibrationOp
     };
     scene.range.sigma_m = o.sigma_m;
     scene.range.bias_m = bias_m;
-    scene.range.bias_slope_m_per_deg = 0.0;
+    scene.range.bias_slope_m_per_deg = o.bias_slope_m_per_deg;
     scene.range.dust_fraction = o.dust_fraction;
     scene
 }
@@ -135,6 +140,7 @@ fn run_one(
         rotation_err_deg: cos.acos().to_degrees(),
         origin_err_mm: (cal.origin_in_rotation() - origin_true).norm() * 1e3,
         offset_err_mm: (cal.range_offset_m - truth.sensor.range_bias_m).abs() * 1e3,
+        slope_mm_per_deg: cal.range_offset_slope_m_per_deg * 1e3,
         rotation_sigma_deg: ((axis("x").powi(2) + axis("y").powi(2) + axis("z").powi(2)) / 2.0)
             .sqrt(),
         origin_sigma_mm: sigma["origin_total_mm"].as_f64().unwrap_or(f64::NAN),
@@ -181,6 +187,7 @@ pub fn evaluate_calibration(
                         rotation_err_deg: f64::NAN,
                         origin_err_mm: f64::NAN,
                         offset_err_mm: f64::NAN,
+                        slope_mm_per_deg: f64::NAN,
                         rotation_sigma_deg: f64::NAN,
                         origin_sigma_mm: f64::NAN,
                         offset_sigma_mm: f64::NAN,
@@ -205,6 +212,7 @@ pub fn evaluate_calibration(
         scene: o.scene.clone(),
         sigma_m: o.sigma_m,
         dust_fraction: o.dust_fraction,
+        bias_slope_m_per_deg: o.bias_slope_m_per_deg,
         runs,
         summary,
     })
@@ -213,10 +221,11 @@ pub fn evaluate_calibration(
 /// One line per run, then the worst cases.
 pub fn calibration_table(e: &CalibrationEvaluation) -> String {
     let mut s = format!(
-        "calibration scene {}: range sigma {:.1} mm, dust {:.1}%\n",
+        "calibration scene {}: range sigma {:.1} mm, dust {:.1}%, bias slope {:.3} mm/deg\n",
         e.scene.display(),
         e.sigma_m * 1e3,
-        e.dust_fraction * 1e2
+        e.dust_fraction * 1e2,
+        e.bias_slope_m_per_deg * 1e3
     );
     s.push_str(&format!(
         "{:<12} {:>5} {:>7} | {:>9} {:>9} {:>5} | {:>7} {:>7} {:>5} | {:>7} {:>7} {:>5}\n",

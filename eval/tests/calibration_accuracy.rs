@@ -22,6 +22,7 @@ fn run(
     modes: Vec<Mode>,
     seeds: Vec<u64>,
     biases_m: Vec<f64>,
+    bias_slope_m_per_deg: f64,
 ) -> CalibrationEvaluation {
     let options = CalibrationOptions {
         scene: repo(scene),
@@ -29,6 +30,7 @@ fn run(
         modes,
         seeds,
         biases_m,
+        bias_slope_m_per_deg,
         sigma_m: 0.012,
         dust_fraction: 0.01,
         sets: vec![],
@@ -51,9 +53,10 @@ fn assert_honest(e: &CalibrationEvaluation) {
     );
 }
 
-/// One bay sweep with a 20 mm range bias, in the default suite: the bay's target is 9 m from
-/// the scanner, so the frame is only as good as its reported sigma (~0.025 deg, ~1 mm; see
-/// the module docs of calibrate_321), but the offset is well within 1 mm.
+/// One bay sweep with a 20 mm range bias and the bay scanner's 0.05 mm/deg slope, in the
+/// default suite: the bay's target is 9 m from the scanner, so the frame is only as good as
+/// its reported sigma (~0.025 deg, ~1 mm; README "Accuracy"), but offset and slope are
+/// recovered.
 #[test]
 fn bay_sweep_through_the_calibration_pipeline() {
     let e = run(
@@ -61,10 +64,12 @@ fn bay_sweep_through_the_calibration_pipeline() {
         vec![Mode::Hz50Step05],
         vec![1],
         vec![0.02],
+        5e-5,
     );
     assert_honest(&e);
     let r = &e.runs[0];
     assert!(r.offset_err_mm < 1.0, "{r:?}");
+    assert!((r.slope_mm_per_deg - 0.05).abs() < 0.005, "{r:?}");
     // The geometry's precision, as the fit reports it (a change here means a change in what
     // the estimator uses).
     assert!(
@@ -75,19 +80,20 @@ fn bay_sweep_through_the_calibration_pipeline() {
 }
 
 /// 5 seeds x both scanner modes x range bias 0 / 20 mm.
-fn full_sweep(scene: &str) -> CalibrationEvaluation {
+fn full_sweep(scene: &str, bias_slope_m_per_deg: f64) -> CalibrationEvaluation {
     run(
         scene,
         vec![Mode::Hz25Step025, Mode::Hz50Step05],
         (1..=5).collect(),
         vec![0.0, 0.02],
+        bias_slope_m_per_deg,
     )
 }
 
 #[test]
 #[ignore]
 fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
-    let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml");
+    let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml", 0.0);
     assert_honest(&e);
     let s = &e.summary;
     assert!(
@@ -96,10 +102,27 @@ fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
     );
 }
 
+/// The bay again with its scanner's range error slope (0.05 mm/deg), which calibrate.yaml
+/// estimates: the frame is as good as without it.
+#[test]
+#[ignore]
+fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
+    let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 5e-5);
+    assert_honest(&e);
+    assert!(e.summary.worst_offset_mm <= 1.0, "{:?}", e.summary);
+    assert!(
+        e.runs
+            .iter()
+            .all(|r| (r.slope_mm_per_deg - 0.05).abs() < 0.005),
+        "{:?}",
+        e.runs
+    );
+}
+
 #[test]
 #[ignore]
 fn bay_errors_stay_within_the_reported_sigma_over_seeds_modes_and_bias() {
-    let e = full_sweep("pipelines/scenes/bay-calibration.yaml");
+    let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 0.0);
     assert_honest(&e);
     assert!(e.summary.worst_offset_mm <= 1.0, "{:?}", e.summary);
 }

@@ -46,6 +46,11 @@ pub struct Calibration {
     /// 1-sigma of `range_offset_m`, metres (0 when it was not estimated).
     #[serde(default)]
     pub range_offset_sigma_m: f64,
+    /// The part of the range error linear in the SICK beam angle theta, metres per degree:
+    /// measured = true + range_offset_m + this * (theta - 90 deg). 0 unless the calibration
+    /// estimated it; the deskew stage subtracts it with the offset.
+    #[serde(default)]
+    pub range_offset_slope_m_per_deg: f64,
     /// Free-form report of the calibration (see the calibrate_321 stage docs).
     #[serde(default)]
     pub diagnostics: serde_json::Value,
@@ -65,6 +70,7 @@ impl Calibration {
             rotation_from_world: to_rows(&inv),
             range_offset_m: 0.0,
             range_offset_sigma_m: 0.0,
+            range_offset_slope_m_per_deg: 0.0,
             diagnostics: serde_json::Value::Null,
         }
     }
@@ -124,6 +130,13 @@ impl Calibration {
             return Err(format!(
                 "range_offset_m = {} is not a plausible range offset (|b| <= 1 m)",
                 self.range_offset_m
+            ));
+        }
+        // 10 mm per degree would be metres across the fan: not a range error model.
+        let slope = self.range_offset_slope_m_per_deg;
+        if !slope.is_finite() || slope.abs() > 0.01 {
+            return Err(format!(
+                "range_offset_slope_m_per_deg = {slope} is not a plausible range error slope (|s| <= 0.01 m/deg)"
             ));
         }
         Ok(())

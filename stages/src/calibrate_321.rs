@@ -23,7 +23,13 @@
 //! of radius r ~ 17 mm around it, far closer than any calibration plane).
 //!
 //! The range offset follows `bedscan_pipeline::calibration`: measured = true + b, so the
-//! deskew stage subtracts b. The calibration sweep itself must be deskewed WITHOUT a range
+//! deskew stage subtracts b. With `estimate_range_slope` the error is b + s (theta - 90 deg)
+//! per SICK beam angle theta, s estimated in the same fit (the ground spans the fan).
+//!
+//! Precision: W's x axis is the line ground-board 2, so its yaw is only as good as board 2's
+//! normal, sigma_perp / (sqrt(N) w / sqrt(12)) for N beams on a board of width w. The reported
+//! sigma is that bound (the fit is maximum likelihood for range noise); a target far from the
+//! scanner gets few beams and a yaw sigma of a few 0.01 deg. The calibration sweep itself must be deskewed WITHOUT a range
 //! offset correction, or b is estimated on top of the old one.
 //!
 //! Alternatively the options give the plane equations or the point pairs directly, which
@@ -51,7 +57,7 @@ use frame::{
     affine_from_pairs, nearest_rotation, paper_angles, plane_angle_deg, pose, Frame321, FrameError,
     Plane, ROLE_NAMES,
 };
-use joint::{Beams, Moments, PlaneAt};
+use joint::{Beams, Estimate, Moments, PlaneAt, RangeBias};
 
 /// Plane equations `a x + b y + c z + d = 0` in R (metres; the normal need not be unit).
 #[derive(Clone, Debug, Deserialize, JsonSchema)]
@@ -118,6 +124,13 @@ pub struct Calibrate321Config {
     /// Estimate the scanner's constant range offset jointly with the planes.
     #[serde(default = "default_true")]
     pub estimate_range_offset: bool,
+    /// Also estimate a range error linear in the SICK beam angle theta, jointly:
+    /// measured = true + offset + slope (theta - 90 deg) (units differ by a few mm across
+    /// the fan). The ground, seen over the whole fan, determines it; it goes into the
+    /// calibration file (`range_offset_slope_m_per_deg`) and the deskew stage subtracts it
+    /// too. Needs `estimate_range_offset`.
+    #[serde(default)]
+    pub estimate_range_slope: bool,
     /// The range offset is searched in [-this, +this] metres.
     #[serde(default = "default_max_offset")]
     pub max_range_offset_m: f64,
@@ -258,6 +271,12 @@ impl Stage for Calibrate321 {
             return Err(StageError::param(
                 "min_points",
                 "at least 10 points are needed to fit and trim a plane",
+            ));
+        }
+        if config.estimate_range_slope && !config.estimate_range_offset {
+            return Err(StageError::param(
+                "estimate_range_slope",
+                "needs estimate_range_offset (the slope is estimated with the offset)",
             ));
         }
         if config.max_iterations == 0 {
@@ -584,10 +603,13 @@ impl Calibrate321 {
 
         let cov = fit.covariance.as_ref();
         let sigma = cov.map(|c| frame_sigma(&fit.fitted, c));
-        let offset_sigma = match (cov, cfg.estimate_range_offset) {
-            (Some(c), true) => c[(9, 9)].max(0.0).sqrt(),
+        // The covariance holds the 9 plane parameters, then the offset, then the slope.
+        let global_sigma = |index: usize, estimated: bool| match cov {
+            Some(c) if estimated => c[(index, index)].max(0.0).sqrt(),
             _ => 0.0,
         };
+        let offset_sigma = global_sigma(9, cfg.estimate_range_offset);
+        let slope_sigma = global_sigma(10, cfg.estimate_range_slope);
 
         let planes_json: Vec<Value> = (0..3)
             .map(|k| {
@@ -620,9 +642,12 @@ impl Calibrate321 {
         });
         diagnostics["range_offset"] = json!({
             "estimated": cfg.estimate_range_offset,
-            "offset_mm": round(fit.offset_m * 1e3, 4),
+            "offset_mm": round(fit.bias.offset_m * 1e3, 4),
             "sigma_mm": round(offset_sigma * 1e3, 4),
-            "convention": "measured range = true range + offset; deskew subtracts it",
+            "slope_estimated": cfg.estimate_range_slope,
+            "slope_mm_per_deg": round(fit.bias.slope_m_per_deg * 1e3, 6),
+            "slope_sigma_mm_per_deg": round(slope_sigma * 1e3, 6),
+            "convention": "measured range = true range + offset + slope (beam angle - 90 deg); deskew subtracts it",
         });
         diagnostics["sigma"] = match sigma {
             Some(s) => s,
@@ -630,8 +655,9 @@ impl Calibrate321 {
         };
         let mut cal = Calibration::from_world_from_rotation(frame.world_from_rotation());
         cal.rotation_from_world = to_rows(&frame.rotation_from_world());
-        cal.range_offset_m = fit.offset_m;
+        cal.range_offset_m = fit.bias.offset_m;
         cal.range_offset_sigma_m = offset_sigma;
+        cal.range_offset_slope_m_per_deg = fit.bias.slope_m_per_deg;
         cal.diagnostics = diagnostics;
         Ok(cal)
     }
@@ -640,18 +666,27 @@ impl Calibrate321 {
     /// start it, then rounds of the range-space Gauss-Newton fit and trimming.
     fn joint_fit(&self, beams: &Beams, roles: &[&Candidate; 3]) -> Result<JointFit, StageError> {
         let cfg = &self.config;
-        let estimate = cfg.estimate_range_offset;
+        let estimate = Estimate {
+            offset: cfg.estimate_range_offset,
+            slope: cfg.estimate_range_slope,
+        };
         let min_cos = cfg.max_incidence_deg.to_radians().cos();
         let moments: Vec<Moments> = roles
             .iter()
             .map(|c| Moments::gather(beams, &c.indices))
             .collect();
-        let mut offset_m = if estimate {
-            joint::best_offset(&moments, cfg.max_range_offset_m)
-        } else {
-            0.0
+        let mut bias = RangeBias {
+            offset_m: if estimate.offset {
+                joint::best_offset(&moments, cfg.max_range_offset_m)
+            } else {
+                0.0
+            },
+            slope_m_per_deg: 0.0,
         };
-        let mut planes: Vec<Plane> = moments.iter().map(|m| m.plane(offset_m).plane).collect();
+        let mut planes: Vec<Plane> = moments
+            .iter()
+            .map(|m| m.plane(bias.offset_m).plane)
+            .collect();
         let mut kept: Vec<Vec<u32>> = roles.iter().map(|c| c.indices.clone()).collect();
         let mut rounds = 0;
         loop {
@@ -668,19 +703,19 @@ impl Calibrate321 {
                     )));
                 }
             }
-            let fit = joint::fit_in_range(beams, &kept, &planes, offset_m, estimate, min_cos);
-            if fit.offset_m.abs() > cfg.max_range_offset_m {
+            let fit = joint::fit_in_range(beams, &kept, &planes, bias, estimate, min_cos);
+            if fit.bias.offset_m.abs() > cfg.max_range_offset_m {
                 return Err(StageError::failed(format!(
                     "the range offset came out as {:.1} mm, beyond max_range_offset_m ({:.1} mm): the planes do not fit a constant offset",
-                    fit.offset_m * 1e3,
+                    fit.bias.offset_m * 1e3,
                     cfg.max_range_offset_m * 1e3
                 )));
             }
             planes = fit.planes.iter().map(|p| p.plane).collect();
-            offset_m = fit.offset_m;
+            bias = fit.bias;
             let done = |fit: joint::RangeFit| JointFit {
                 fitted: fit.planes,
-                offset_m: fit.offset_m,
+                bias: fit.bias,
                 covariance: fit.covariance,
                 stats: fit.stats,
                 iterations: rounds,
@@ -696,11 +731,12 @@ impl Calibrate321 {
                         .indices
                         .par_iter()
                         .filter_map(|&i| {
+                            let i = i as usize;
                             joint::range_residual(
                                 &planes[k],
-                                &beams.point(i as usize),
-                                &beams.direction(i as usize),
-                                offset_m,
+                                &beams.point(i),
+                                &beams.direction(i),
+                                bias.at(beams, i),
                             )
                         })
                         .map(f64::abs)
@@ -720,11 +756,12 @@ impl Calibrate321 {
                         .par_iter()
                         .copied()
                         .filter(|&i| {
-                            let (p, d) = (beams.point(i as usize), beams.direction(i as usize));
-                            let own = joint::range_residual(&planes[k], &p, &d, offset_m)
+                            let i = i as usize;
+                            let (p, d, b) = (beams.point(i), beams.direction(i), bias.at(beams, i));
+                            let own = joint::range_residual(&planes[k], &p, &d, b)
                                 .is_some_and(|e| e.abs() <= thresholds[k]);
                             // Near another calibration plane (where two planes meet) a point's plane is ambiguous.
-                            let q = p - d * offset_m;
+                            let q = p - d * b;
                             own && (0..3)
                                 .all(|j| j == k || planes[j].distance(&q).abs() > thresholds[j])
                         })
@@ -830,7 +867,7 @@ impl Calibrate321 {
 /// The result of the joint fit, in role order [ground, board_x, board_y].
 struct JointFit {
     fitted: Vec<PlaneAt>,
-    offset_m: f64,
+    bias: RangeBias,
     covariance: Option<DMatrix<f64>>,
     /// Per plane: points used, RMS in range, RMS orthogonal (metres).
     stats: Vec<(usize, f64, f64)>,

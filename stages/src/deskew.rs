@@ -198,6 +198,8 @@ pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError>
 pub struct Deskew {
     config: DeskewConfig,
     range_offset_m: f64,
+    /// From the calibration: the range error's part per degree of SICK angle from 90 deg.
+    range_slope_m_per_deg: f64,
     range_offset_source: &'static str,
 }
 
@@ -292,7 +294,22 @@ impl Deskew {
             .par_iter()
             .map(|&t| source.at(t + offset).unwrap_or(f64::NAN))
             .collect();
-        let keep = |i: usize| !alpha[i].is_nan() && ranges[i] as f64 - self.range_offset_m > 0.0;
+        // The calibration's range error: a constant, plus a part per degree of beam angle
+        // when the calibration estimated one (then the beam angles are needed).
+        let beam_angle = match (self.range_slope_m_per_deg != 0.0, &cloud.beam_angle_deg) {
+            (false, _) => None,
+            (true, Some(a)) => Some(a),
+            (true, None) => {
+                return Err(StageError::input(
+                    "the calibration has a range slope per beam angle, but the cloud has no beam angles (beam_angle_deg)",
+                ))
+            }
+        };
+        let range_error = |i: usize| {
+            self.range_offset_m
+                + beam_angle.map_or(0.0, |a| self.range_slope_m_per_deg * (a[i] as f64 - 90.0))
+        };
+        let keep = |i: usize| !alpha[i].is_nan() && ranges[i] as f64 - range_error(i) > 0.0;
         let n = cloud.len();
         let outside = alpha.par_iter().filter(|a| a.is_nan()).count();
         let share = if n == 0 {
@@ -373,7 +390,7 @@ impl Deskew {
             .for_each(|(j, (x, y, z, a_o, r_o, t_o))| {
                 let i = kept.as_ref().map_or(j, |k| k[j] as usize);
                 let p = cloud.point(i);
-                let corrected = ranges[i] as f64 - self.range_offset_m;
+                let corrected = ranges[i] as f64 - range_error(i);
                 // The beam direction from the L coordinates, so any L cloud works.
                 let norm = p.norm();
                 let p = if norm > 0.0 {
@@ -424,6 +441,7 @@ impl Deskew {
             "time_offset_s": offset,
             "r_m": r_axis,
             "range_offset_m": self.range_offset_m,
+            "range_slope_m_per_deg": self.range_slope_m_per_deg,
             "range_offset_source": self.range_offset_source,
             "beams": n,
             "points": m,
@@ -502,6 +520,7 @@ impl Stage for Deskew {
                 format!("{}: no such file", config.encoder_log),
             ));
         }
+        let mut range_slope_m_per_deg = 0.0;
         let (range_offset_m, range_offset_source) =
             match (config.range_offset_m, config.calibration.is_empty()) {
                 (Some(_), false) => {
@@ -519,16 +538,19 @@ impl Stage for Deskew {
                     }
                     (b, "range_offset_m")
                 }
-                (None, false) => (
-                    Calibration::load_for_build(&PathBuf::from(&config.calibration), ctx)?
-                        .map_or(0.0, |cal| cal.range_offset_m),
-                    "calibration",
-                ),
+                (None, false) => {
+                    let cal =
+                        Calibration::load_for_build(&PathBuf::from(&config.calibration), ctx)?;
+                    range_slope_m_per_deg =
+                        cal.as_ref().map_or(0.0, |c| c.range_offset_slope_m_per_deg);
+                    (cal.map_or(0.0, |c| c.range_offset_m), "calibration")
+                }
                 (None, true) => (0.0, "none"),
             };
         Ok(Deskew {
             config,
             range_offset_m,
+            range_slope_m_per_deg,
             range_offset_source,
         })
     }
@@ -691,6 +713,40 @@ mod tests {
         assert!((c.alpha_deg.as_ref().unwrap()[1] as f64 - alpha0 - 6.0).abs() < 1e-5);
         assert!((c.range_m.as_ref().unwrap()[1] as f64 - rc).abs() < 1e-6);
         assert_eq!(c.frame, Frame::Rotation);
+    }
+
+    #[test]
+    fn the_calibrations_range_slope_is_subtracted_per_beam_angle() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cal = Calibration::from_world_from_rotation(nalgebra::Matrix4::identity());
+        cal.range_offset_m = 0.01;
+        cal.range_offset_slope_m_per_deg = 1e-4;
+        let file = dir.path().join("cal.yaml");
+        cal.save(&file).unwrap();
+        // Straight ahead (90 deg) only the offset is taken off; at 40 deg also 5 mm.
+        let rho = 4.0f64;
+        let beam = |theta: f64| {
+            Vector3::new(0.0, theta.to_radians().cos(), theta.to_radians().sin()) * rho
+        };
+        let mut cloud = PointCloud::from_points(Frame::Lidar, &[beam(90.0), beam(40.0)]);
+        cloud.time_s = Some(vec![0.0, 0.0].into());
+        cloud.range_m = Some(vec![rho as f32; 2].into());
+        cloud.beam_angle_deg = Some(vec![90.0, 40.0].into());
+        let options = json!({ "rate_deg_s": 1.0, "r_m": 0.0, "calibration": file });
+        let out = deskew(options.clone(), Output::cloud(cloud.clone())).unwrap();
+        let r = out.cloud.unwrap().range_m.clone().unwrap();
+        assert!((r[0] as f64 - (rho - 0.01)).abs() < 1e-6, "{}", r[0]);
+        assert!(
+            (r[1] as f64 - (rho - 0.01 + 0.005)).abs() < 1e-6,
+            "{}",
+            r[1]
+        );
+        // Without beam angles the slope cannot be applied: an error, not a silent skip.
+        cloud.beam_angle_deg = None;
+        let err = deskew(options, Output::cloud(cloud))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("beam_angle_deg"), "{err}");
     }
 
     #[test]

@@ -63,6 +63,10 @@ pub struct Args {
     /// With --calibration-accuracy: the calibration scene.
     #[arg(long, default_value = "pipelines/scenes/bay-calibration.yaml")]
     pub calibration_scene: PathBuf,
+    /// With --calibration-accuracy: the scanner's range error per degree of beam angle
+    /// (mm/deg), in every run.
+    #[arg(long, default_value_t = 0.0)]
+    pub bias_slope_mm_per_deg: f64,
     /// With --calibration-accuracy: seeds 1..=N.
     #[arg(long, default_value_t = 5)]
     pub seeds: u64,
@@ -139,6 +143,7 @@ fn run_calibration_accuracy(args: Args) -> Result<(), Failure> {
         modes: vec![Mode::Hz25Step025, Mode::Hz50Step05],
         seeds: (1..=args.seeds).collect(),
         biases_m: vec![0.0, bias_mm / 1000.0],
+        bias_slope_m_per_deg: args.bias_slope_mm_per_deg / 1000.0,
         sigma_m: args.sigma_mm / 1000.0,
         dust_fraction: args.dust_percent / 100.0,
         sets: args.sets,

@@ -16,6 +16,11 @@
 //!    meets the plane), which is the maximum-likelihood residual for range noise, over every
 //!    point, in f64 with parallel reductions.
 //!
+//! Optionally the range error also has a part linear in the SICK beam angle theta:
+//! `measured = true + b + s (theta - 90 deg)` (some units drift by a few mm across the fan).
+//! The ground, seen over the whole fan, makes s observable; it is one more column of the same
+//! Gauss-Newton fit.
+//!
 //! The 1-sigma of all parameters is the sandwich `H^-1 (sum e^2 J J^T) H^-1` at the optimum
 //! (robust to noise that varies with range or incidence).
 
@@ -49,6 +54,29 @@ impl Beams<'_> {
         let (sa, ca) = (alpha_deg[i] as f64).to_radians().sin_cos();
         let (st, ct) = (beam_angle_deg[i] as f64).to_radians().sin_cos();
         Vector3::new(-sa * ct, ca * ct, st)
+    }
+
+    /// The SICK beam angle minus 90 deg (straight ahead), degrees: what the range slope
+    /// multiplies. 0 without directions.
+    #[inline]
+    pub fn angle_from_ahead_deg(&self, i: usize) -> f64 {
+        self.directions
+            .map_or(0.0, |(_, beam_angle_deg)| beam_angle_deg[i] as f64 - 90.0)
+    }
+}
+
+/// The scanner's systematic range error: `offset_m + slope_m_per_deg (theta - 90 deg)`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RangeBias {
+    pub offset_m: f64,
+    pub slope_m_per_deg: f64,
+}
+
+impl RangeBias {
+    /// The error of point `i`'s range, metres.
+    #[inline]
+    pub fn at(&self, beams: &Beams, i: usize) -> f64 {
+        self.offset_m + self.slope_m_per_deg * beams.angle_from_ahead_deg(i)
     }
 }
 
@@ -220,13 +248,13 @@ fn plane_through(normal: Vector3<f64>, centroid: Vector3<f64>, shift: f64) -> Pl
     }
 }
 
-/// Per-plane sums of one Gauss-Newton pass over (tilt 1, tilt 2, shift, b).
+/// Per-plane sums of one Gauss-Newton pass over (tilt 1, tilt 2, shift, b, s).
 #[derive(Clone, Copy)]
 struct RangeSums {
-    jtj: nalgebra::Matrix4<f64>,
-    jte: nalgebra::Vector4<f64>,
+    jtj: nalgebra::Matrix5<f64>,
+    jte: nalgebra::Vector5<f64>,
     /// sum e^2 J J^T: the "meat" of the sandwich covariance.
-    meat: nalgebra::Matrix4<f64>,
+    meat: nalgebra::Matrix5<f64>,
     sse_range: f64,
     sse_normal: f64,
     count: usize,
@@ -235,9 +263,9 @@ struct RangeSums {
 impl RangeSums {
     fn zero() -> Self {
         RangeSums {
-            jtj: nalgebra::Matrix4::zeros(),
-            jte: nalgebra::Vector4::zeros(),
-            meat: nalgebra::Matrix4::zeros(),
+            jtj: nalgebra::Matrix5::zeros(),
+            jte: nalgebra::Vector5::zeros(),
+            meat: nalgebra::Matrix5::zeros(),
             sse_range: 0.0,
             sse_normal: 0.0,
             count: 0,
@@ -264,26 +292,35 @@ pub fn range_residual(plane: &Plane, p: &Vector3<f64>, d: &Vector3<f64>, b: f64)
     (c.abs() > 1e-6).then(|| plane.distance(p) / c - b)
 }
 
+/// Which parts of the range error [`fit_in_range`] estimates (the others stay at the start).
+#[derive(Clone, Copy, Debug)]
+pub struct Estimate {
+    pub offset: bool,
+    pub slope: bool,
+}
+
 /// The result of [`fit_in_range`].
 pub struct RangeFit {
     pub planes: Vec<PlaneAt>,
-    pub offset_m: f64,
-    /// Covariance of (tilt 1, tilt 2, shift) per plane, then b when estimated (sandwich).
+    pub bias: RangeBias,
+    /// Covariance of (tilt 1, tilt 2, shift) per plane, then b and s when estimated
+    /// (sandwich).
     pub covariance: Option<DMatrix<f64>>,
     /// Per plane: points used, RMS in range (m), RMS orthogonal to the plane (m).
     pub stats: Vec<(usize, f64, f64)>,
     pub iterations: usize,
 }
 
-/// Gauss-Newton over the range residuals of every point of every plane, jointly with b when
-/// `estimate_offset`. Points seen more obliquely than `min_cos_incidence` are skipped (their
-/// footprint is long and their range residual leverages the normal too much).
+/// Gauss-Newton over the range residuals of every point of every plane, jointly with the
+/// parts of the range error in `estimate`. Points seen more obliquely than
+/// `min_cos_incidence` are skipped (their footprint is long and their range residual
+/// leverages the normal too much).
 pub fn fit_in_range(
     beams: &Beams,
     sets: &[Vec<u32>],
     start: &[Plane],
-    start_offset: f64,
-    estimate_offset: bool,
+    start_bias: RangeBias,
+    estimate: Estimate,
     min_cos_incidence: f64,
 ) -> RangeFit {
     let mut planes: Vec<PlaneAt> = start
@@ -297,8 +334,25 @@ pub fn fit_in_range(
             plane_through(pl.normal, mean, -pl.distance(&mean))
         })
         .collect();
-    let mut b = start_offset;
-    let np = 3 * planes.len() + usize::from(estimate_offset);
+    let mut bias = start_bias;
+    // Parameters: 3 per plane, then b, then s (those estimated). Column 3 of a point's
+    // Jacobian is b's, column 4 s'.
+    let plane_params = 3 * planes.len();
+    let globals: Vec<usize> = [(3, estimate.offset), (4, estimate.slope)]
+        .into_iter()
+        .filter_map(|(column, on)| on.then_some(column))
+        .collect();
+    let np = plane_params + globals.len();
+    let index = |k: usize, a: usize| -> Option<usize> {
+        if a < 3 {
+            Some(3 * k + a)
+        } else {
+            globals
+                .iter()
+                .position(|&c| c == a)
+                .map(|g| plane_params + g)
+        }
+    };
     let mut iterations = 0;
     loop {
         iterations += 1;
@@ -308,19 +362,22 @@ pub fn fit_in_range(
             .map(|(pa, set)| {
                 set.par_iter()
                     .fold(RangeSums::zero, |mut acc, &i| {
-                        let (p, d) = (beams.point(i as usize), beams.direction(i as usize));
+                        let i = i as usize;
+                        let (p, d) = (beams.point(i), beams.direction(i));
                         let c = pa.plane.normal.dot(&d);
                         if c.abs() < min_cos_incidence {
                             return acc;
                         }
+                        let b = bias.at(beams, i);
                         let e = pa.plane.distance(&p) / c - b;
                         // The point where the beam meets the plane, relative to the centroid.
                         let x = p - d * (e + b) - pa.centroid;
-                        let j = nalgebra::Vector4::new(
+                        let j = nalgebra::Vector5::new(
                             pa.tangents[0].dot(&x) / c,
                             pa.tangents[1].dot(&x) / c,
                             -1.0 / c,
                             -1.0,
+                            -beams.angle_from_ahead_deg(i),
                         );
                         let jjt = j * j.transpose();
                         acc.jtj += jjt;
@@ -337,14 +394,14 @@ pub fn fit_in_range(
         let mut h = DMatrix::<f64>::zeros(np, np);
         let mut g = nalgebra::DVector::<f64>::zeros(np);
         let mut meat = DMatrix::<f64>::zeros(np, np);
-        let index = |k: usize, a: usize| if a < 3 { 3 * k + a } else { np - 1 };
-        let used = if estimate_offset { 4 } else { 3 };
         for (k, s) in sums.iter().enumerate() {
-            for a in 0..used {
-                g[index(k, a)] += s.jte[a];
-                for c in 0..used {
-                    h[(index(k, a), index(k, c))] += s.jtj[(a, c)];
-                    meat[(index(k, a), index(k, c))] += s.meat[(a, c)];
+            for a in 0..5 {
+                let Some(ia) = index(k, a) else { continue };
+                g[ia] += s.jte[a];
+                for c in 0..5 {
+                    let Some(ic) = index(k, c) else { continue };
+                    h[(ia, ic)] += s.jtj[(a, c)];
+                    meat[(ia, ic)] += s.meat[(a, c)];
                 }
             }
         }
@@ -361,7 +418,7 @@ pub fn fit_in_range(
         let Some(h_inv) = h.clone().try_inverse() else {
             return RangeFit {
                 planes,
-                offset_m: b,
+                bias,
                 covariance: None,
                 stats,
                 iterations,
@@ -373,7 +430,7 @@ pub fn fit_in_range(
             let covariance = Some(&h_inv * meat * &h_inv);
             return RangeFit {
                 planes,
-                offset_m: b,
+                bias,
                 covariance,
                 stats,
                 iterations,
@@ -383,8 +440,11 @@ pub fn fit_in_range(
             let moved = perturbed(pa, [step[3 * k], step[3 * k + 1], step[3 * k + 2]]);
             *pa = plane_through(moved.normal, pa.centroid, -moved.distance(&pa.centroid));
         }
-        if estimate_offset {
-            b += step[np - 1];
+        if let Some(i) = index(0, 3) {
+            bias.offset_m += step[i];
+        }
+        if let Some(i) = index(0, 4) {
+            bias.slope_m_per_deg += step[i];
         }
     }
 }
@@ -468,11 +528,22 @@ mod tests {
         assert!(without > 100.0 * with.max(1e-12), "{without} vs {with}");
         // Gauss-Newton from a rough start (the planes at b = 0, b = 0) lands on the truth.
         let start: Vec<Plane> = moments.iter().map(|m| m.plane(0.0).plane).collect();
-        let fit = fit_in_range(&beams, &sets, &start, 0.0, true, 0.2);
+        let only_offset = Estimate {
+            offset: true,
+            slope: false,
+        };
+        let fit = fit_in_range(
+            &beams,
+            &sets,
+            &start,
+            RangeBias::default(),
+            only_offset,
+            0.2,
+        );
         assert!(
-            (fit.offset_m - 0.02).abs() < 1e-5,
+            (fit.bias.offset_m - 0.02).abs() < 1e-5,
             "GN b = {}",
-            fit.offset_m
+            fit.bias.offset_m
         );
         assert!(fit.iterations < 10, "{} iterations", fit.iterations);
         for (pa, (n, d)) in fit.planes.iter().zip(truth) {
@@ -482,8 +553,21 @@ mod tests {
         let cov = fit.covariance.unwrap();
         assert!(cov.iter().all(|v| v.is_finite()) && cov[(9, 9)] < 1e-10);
         // With b held at 0 the fit has 9 parameters and keeps b = 0.
-        let fixed = fit_in_range(&beams, &sets, &start, 0.0, false, 0.2);
-        assert_eq!(fixed.offset_m, 0.0);
+        let none = Estimate {
+            offset: false,
+            slope: false,
+        };
+        let fixed = fit_in_range(&beams, &sets, &start, RangeBias::default(), none, 0.2);
+        assert_eq!(fixed.bias, RangeBias::default());
         assert_eq!(fixed.covariance.unwrap().nrows(), 9);
+        // Estimating a slope too finds none here (11 parameters).
+        let both = Estimate {
+            offset: true,
+            slope: true,
+        };
+        let fit = fit_in_range(&beams, &sets, &start, RangeBias::default(), both, 0.2);
+        assert!((fit.bias.offset_m - 0.02).abs() < 1e-5);
+        assert!(fit.bias.slope_m_per_deg.abs() < 1e-7);
+        assert_eq!(fit.covariance.unwrap().nrows(), 11);
     }
 }
