@@ -22,8 +22,32 @@ pub type Column<T> = Arc<[T]>;
 
 /// A column of `n` copies of `value`, allocated once. Fill it in place through
 /// `Arc::get_mut` (it is unique until shared); unlike `Vec::into`, nothing is copied.
-pub fn new_column<T: Clone>(n: usize, value: T) -> Column<T> {
-    std::iter::repeat_n(value, n).collect()
+///
+/// The copies are written in parallel: a fresh allocation's pages are mapped on first write,
+/// and for the columns of a large cloud that page-fault work is most of the cost of the
+/// allocation (a third of decode + deskew + transform when written by one thread).
+pub fn new_column<T: Clone + Send + Sync>(n: usize, value: T) -> Column<T> {
+    let mut column = Arc::<[T]>::new_uninit_slice(n);
+    Arc::get_mut(&mut column)
+        .expect("a new allocation is unique")
+        .par_iter_mut()
+        .with_min_len(1 << 14)
+        .for_each(|slot| {
+            slot.write(value.clone());
+        });
+    // SAFETY: every element was written just above.
+    unsafe { column.assume_init() }
+}
+
+/// The values of `column` at `indices` (in that order), gathered in parallel straight into
+/// the new column: no Vec -> Arc copy.
+pub fn gather<T: Copy + Default + Send + Sync>(column: &Column<T>, indices: &[u32]) -> Column<T> {
+    let mut out = new_column(indices.len(), T::default());
+    let dst = Arc::get_mut(&mut out).expect("a new column is unique");
+    dst.par_iter_mut()
+        .zip(indices.par_iter())
+        .for_each(|(d, &i)| *d = column[i as usize]);
+    out
 }
 
 /// The coordinate frame the points are in (see `shared/spec/frames.md`).
@@ -210,15 +234,24 @@ impl PointCloud {
 
     /// The points at `indices` (in that order). Columns are gathered in parallel.
     pub fn select(&self, indices: &[u32]) -> Self {
-        fn gather<T: Copy + Default + Send + Sync>(c: &Column<T>, idx: &[u32]) -> Column<T> {
-            // Gathered straight into the shared column: no Vec -> Arc copy.
-            let mut out = new_column(idx.len(), T::default());
-            let dst = Arc::get_mut(&mut out).expect("a new column is unique");
-            dst.par_iter_mut()
-                .zip(idx.par_iter())
-                .for_each(|(d, &i)| *d = c[i as usize]);
-            out
-        }
+        let (x, y, z) = (
+            gather(&self.x, indices),
+            gather(&self.y, indices),
+            gather(&self.z, indices),
+        );
+        self.select_with_xyz(indices, x, y, z)
+    }
+
+    /// The points at `indices` with new coordinates `x`, `y`, `z` (one per index): every other
+    /// column the cloud has is gathered, the old coordinates are not read.
+    pub fn select_with_xyz(
+        &self,
+        indices: &[u32],
+        x: Column<f32>,
+        y: Column<f32>,
+        z: Column<f32>,
+    ) -> Self {
+        assert!(x.len() == indices.len() && y.len() == indices.len() && z.len() == indices.len());
         fn gather_opt<T: Copy + Default + Send + Sync>(
             c: &Option<Column<T>>,
             idx: &[u32],
@@ -227,9 +260,9 @@ impl PointCloud {
         }
         PointCloud {
             frame: self.frame,
-            x: gather(&self.x, indices),
-            y: gather(&self.y, indices),
-            z: gather(&self.z, indices),
+            x,
+            y,
+            z,
             intensity: gather_opt(&self.intensity, indices),
             time_s: gather_opt(&self.time_s, indices),
             alpha_deg: gather_opt(&self.alpha_deg, indices),

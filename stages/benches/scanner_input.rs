@@ -96,7 +96,7 @@ fn bench(c: &mut Criterion) {
 }
 
 /// `BEDSCAN_BENCH_CPU=1 cargo bench -p bedscan-stages --bench scanner_input`: CPU time per
-/// decode + deskew + transform, 30 runs per dialect.
+/// decode + deskew + transform and per step, 30 runs per dialect.
 fn cpu_report() {
     if std::env::var_os("BEDSCAN_BENCH_CPU").is_none() {
         return;
@@ -115,20 +115,39 @@ fn cpu_report() {
     for dialect in [Dialect::ColaB, Dialect::ColaA] {
         let bytes = capture(dialect);
         let runs = 30;
-        let (c0, w0) = (cpu_seconds().unwrap_or(0.0), std::time::Instant::now());
+        // CPU seconds of the codec, the decode stage, deskew and transform.
+        let mut stage_cpu = [0.0; 4];
+        let mut lap = {
+            let mut last = cpu_seconds().unwrap_or(0.0);
+            move |stage: usize, cpu: &mut [f64; 4]| {
+                let now = cpu_seconds().unwrap_or(0.0);
+                cpu[stage] += now - last;
+                last = now;
+            }
+        };
+        let w0 = std::time::Instant::now();
         for _ in 0..runs {
+            lap(3, &mut stage_cpu); // nothing runs between two laps: adds 0
             let cap = bedscan_sick::decode_bytes(&bytes, &DecodeOptions::default()).unwrap();
+            lap(0, &mut stage_cpu);
             let (cloud, table, _) = decode.build(&cap);
+            lap(1, &mut stage_cpu);
             let (r, _) = deskew.apply(&cloud, Some(&table)).unwrap();
+            lap(2, &mut stage_cpu);
             std::hint::black_box(transform_cloud(&r, &m, Frame::World));
+            lap(3, &mut stage_cpu);
         }
-        let cpu = (cpu_seconds().unwrap_or(0.0) - c0) / runs as f64;
-        let wall = w0.elapsed().as_secs_f64() / runs as f64;
+        let per_run_ms = stage_cpu.map(|c| c * 1e3 / runs as f64);
+        let cpu: f64 = per_run_ms.iter().sum();
+        let wall = w0.elapsed().as_secs_f64() * 1e3 / runs as f64;
         println!(
-            "{dialect:?}: CPU {:.1} ms per run (CPU/2 cores = {:.1} ms), wall {:.1} ms",
-            cpu * 1e3,
-            cpu * 500.0,
-            wall * 1e3
+            "{dialect:?}: CPU {cpu:.1} ms per run (codec {:.1}, decode stage {:.1}, deskew {:.1}, \
+             transform {:.1}; CPU/2 cores = {:.1} ms), wall {wall:.1} ms",
+            per_run_ms[0],
+            per_run_ms[1],
+            per_run_ms[2],
+            per_run_ms[3],
+            cpu / 2.0,
         );
     }
 }

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use bedscan_pipeline::calibration::Calibration;
-use bedscan_pipeline::cloud::new_column;
+use bedscan_pipeline::cloud::{new_column, Column};
 use bedscan_pipeline::{
     BuildContext, Frame, Input, Need, Output, PointCloud, PortType, Ports, RunContext, ScanTable,
     Stage, StageError,
@@ -99,9 +99,11 @@ enum AlphaSource {
 }
 
 impl AlphaSource {
-    /// alpha at `t`, `None` outside the samples.
+    /// alpha at `t`, `None` outside the samples. `segment` is a hint: the sample index the
+    /// previous call interpolated towards. Beam times mostly increase, so the hint is almost
+    /// always right and the binary search is skipped; the result does not depend on it.
     #[inline]
-    fn at(&self, t: f64) -> Option<f64> {
+    fn at(&self, t: f64, segment: &mut usize) -> Option<f64> {
         match self {
             AlphaSource::Rate { alpha0, rate, t0 } => Some(alpha0 + rate * (t - t0)),
             AlphaSource::Samples { t: ts, alpha } => {
@@ -109,14 +111,58 @@ impl AlphaSource {
                 if t.is_nan() || t < ts[0] || t > ts[last] {
                     return None;
                 }
-                let k = ts.partition_point(|&s| s <= t).min(last);
-                if k == 0 {
-                    return Some(alpha[0]);
-                }
+                // k: the first sample after t (the last one for t == ts[last]).
+                let k = *segment;
+                let k = if (1..=last).contains(&k) && ts[k - 1] <= t && (t < ts[k] || k == last) {
+                    k
+                } else {
+                    ts.partition_point(|&s| s <= t).clamp(1, last)
+                };
+                *segment = k;
                 let w = (t - ts[k - 1]) / (ts[k] - ts[k - 1]);
                 Some(alpha[k - 1] + w * (alpha[k] - alpha[k - 1]))
             }
         }
+    }
+}
+
+/// sin and cos of angles that change little from one call to the next (the platform angle of
+/// consecutive beams): from the sine and cosine of a reference angle and a Taylor series of
+/// the small difference, a few multiplications instead of a `sin_cos` per beam. For a
+/// difference up to 0.05 rad the truncation error is below 1e-17; past that the reference
+/// moves.
+struct NearbySinCos {
+    reference: f64,
+    sin: f64,
+    cos: f64,
+}
+
+impl NearbySinCos {
+    const MAX_STEP_RAD: f64 = 0.05;
+
+    fn new() -> Self {
+        NearbySinCos {
+            reference: 0.0,
+            sin: 0.0,
+            cos: 1.0,
+        }
+    }
+
+    #[inline]
+    fn sin_cos(&mut self, angle: f64) -> (f64, f64) {
+        let d = angle - self.reference;
+        if d.abs() > Self::MAX_STEP_RAD {
+            (self.sin, self.cos) = angle.sin_cos();
+            self.reference = angle;
+            return (self.sin, self.cos);
+        }
+        let d2 = d * d;
+        let sin_d = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0)));
+        let cos_d = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0)));
+        (
+            self.sin * cos_d + self.cos * sin_d,
+            self.cos * cos_d - self.sin * sin_d,
+        )
     }
 }
 
@@ -193,6 +239,24 @@ pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError>
         ));
     }
     Ok((t, a))
+}
+
+/// Beams per unit of parallel work (each carries an interpolation hint and a sin/cos
+/// reference from one beam to the next).
+const CHUNK: usize = 4096;
+
+/// A column of `n` values `f(0)..f(n - 1)`, computed in parallel straight into the column.
+fn column_from_fn<T: Copy + Default + Send + Sync>(
+    n: usize,
+    f: impl Fn(usize) -> T + Sync,
+) -> Column<T> {
+    let mut out = new_column(n, T::default());
+    Arc::get_mut(&mut out)
+        .expect("a new column is unique")
+        .par_iter_mut()
+        .enumerate()
+        .for_each(|(j, v)| *v = f(j));
+    out
 }
 
 pub struct Deskew {
@@ -287,20 +351,43 @@ impl Deskew {
         let c = &self.config;
         let offset = c.time_offset_s;
         let (source, source_name) = self.alpha_source(times, scans)?;
-        // alpha per beam, NaN outside the samples; everything else is derived on the fly.
-        let alpha: Vec<f64> = times
-            .par_iter()
-            .map(|&t| source.at(t + offset).unwrap_or(f64::NAN))
-            .collect();
-        let keep = |i: usize| !alpha[i].is_nan() && ranges[i] as f64 - self.range_offset_m > 0.0;
         let n = cloud.len();
-        let outside = alpha.par_iter().filter(|a| a.is_nan()).count();
+        // alpha per beam, NaN outside the samples; everything else is derived on the fly.
+        // In chunks of consecutive beams, each with its own interpolation hint.
+        let mut alpha = vec![0.0f64; n];
+        alpha
+            .par_chunks_mut(CHUNK)
+            .zip(times.par_chunks(CHUNK))
+            .for_each(|(alpha, times)| {
+                let mut segment = 0;
+                for (a, &t) in alpha.iter_mut().zip(times) {
+                    *a = source.at(t + offset, &mut segment).unwrap_or(f64::NAN);
+                }
+            });
+        let keep = |i: usize| !alpha[i].is_nan() && ranges[i] as f64 - self.range_offset_m > 0.0;
+        // One pass: beams outside the samples (and the first of them), beams kept.
+        let (outside, first_outside, m) = (0..n)
+            .into_par_iter()
+            .fold(
+                || (0, None, 0),
+                |(outside, first, kept): (usize, Option<usize>, usize), i| {
+                    if alpha[i].is_nan() {
+                        (outside + 1, first.or(Some(i)), kept)
+                    } else {
+                        (outside, first, kept + keep(i) as usize)
+                    }
+                },
+            )
+            .reduce(
+                || (0, None, 0),
+                // Folds are in index order: the left one's first beam comes first.
+                |a, b| (a.0 + b.0, a.1.or(b.1), a.2 + b.2),
+            );
         let share = if n == 0 {
             0.0
         } else {
             outside as f64 / n as f64
         };
-        let first_outside = alpha.par_iter().position_first(|a| a.is_nan());
         let telegram_of = |i: usize| -> String {
             let k = cloud.scan_index.as_ref().map(|s| s[i] as usize);
             match (k, scans) {
@@ -329,67 +416,65 @@ impl Deskew {
                 times[i] + offset
             )));
         }
-        let m = (0..n).into_par_iter().filter(|&i| keep(i)).count();
         let kept: Option<Vec<u32>> = (m < n).then(|| {
             (0..n as u32)
                 .into_par_iter()
                 .filter(|&i| keep(i as usize))
                 .collect()
         });
-        // Columns that pass through: shared when nothing is dropped, else gathered (except
-        // the ones replaced below).
-        let base = match &kept {
-            None => cloud.clone(),
-            Some(k) => PointCloud {
-                time_s: None,
-                range_m: None,
-                alpha_deg: None,
-                ..cloud.clone()
-            }
-            .select(k),
-        };
-        let (mut x, mut y, mut z) = (
+        let source_index = |j: usize| kept.as_ref().map_or(j, |k| k[j] as usize);
+        let (mut x, mut y, mut z, mut a_out) = (
             new_column(m, 0f32),
             new_column(m, 0f32),
             new_column(m, 0f32),
-        );
-        let (mut a_out, mut r_out, mut t_out) = (
             new_column(m, 0f32),
-            new_column(m, 0f32),
-            new_column(m, 0f64),
         );
         let r_axis = c.r_m;
         let unique = "a new column is unique";
         (
-            Arc::get_mut(&mut x).expect(unique).par_iter_mut(),
-            Arc::get_mut(&mut y).expect(unique).par_iter_mut(),
-            Arc::get_mut(&mut z).expect(unique).par_iter_mut(),
-            Arc::get_mut(&mut a_out).expect(unique).par_iter_mut(),
-            Arc::get_mut(&mut r_out).expect(unique).par_iter_mut(),
-            Arc::get_mut(&mut t_out).expect(unique).par_iter_mut(),
+            Arc::get_mut(&mut x).expect(unique).par_chunks_mut(CHUNK),
+            Arc::get_mut(&mut y).expect(unique).par_chunks_mut(CHUNK),
+            Arc::get_mut(&mut z).expect(unique).par_chunks_mut(CHUNK),
+            Arc::get_mut(&mut a_out)
+                .expect(unique)
+                .par_chunks_mut(CHUNK),
         )
             .into_par_iter()
             .enumerate()
-            .for_each(|(j, (x, y, z, a_o, r_o, t_o))| {
-                let i = kept.as_ref().map_or(j, |k| k[j] as usize);
-                let p = cloud.point(i);
-                let corrected = ranges[i] as f64 - self.range_offset_m;
-                // The beam direction from the L coordinates, so any L cloud works.
-                let norm = p.norm();
-                let p = if norm > 0.0 {
-                    p * (corrected / norm)
-                } else {
-                    p
-                };
-                let (s, co) = alpha[i].to_radians().sin_cos();
-                let px = p.x + r_axis;
-                *x = (co * px - s * p.y) as f32;
-                *y = (s * px + co * p.y) as f32;
-                *z = p.z as f32;
-                *a_o = alpha[i] as f32;
-                *r_o = corrected as f32;
-                *t_o = times[i] + offset;
+            .for_each(|(chunk, (x, y, z, a_out))| {
+                let mut trig = NearbySinCos::new();
+                for j in 0..x.len() {
+                    let i = source_index(chunk * CHUNK + j);
+                    let p = cloud.point(i);
+                    let corrected = ranges[i] as f64 - self.range_offset_m;
+                    // The beam direction from the L coordinates, so any L cloud works.
+                    let norm = p.norm();
+                    let p = if norm > 0.0 {
+                        p * (corrected / norm)
+                    } else {
+                        p
+                    };
+                    let (s, co) = trig.sin_cos(alpha[i].to_radians());
+                    let px = p.x + r_axis;
+                    x[j] = (co * px - s * p.y) as f32;
+                    y[j] = (s * px + co * p.y) as f32;
+                    z[j] = p.z as f32;
+                    a_out[j] = alpha[i] as f32;
+                }
             });
+        // Ranges and times change only with an offset or dropped beams; else they are shared.
+        let r_out = if self.range_offset_m == 0.0 && kept.is_none() {
+            Arc::clone(ranges)
+        } else {
+            column_from_fn(m, |j| {
+                (ranges[source_index(j)] as f64 - self.range_offset_m) as f32
+            })
+        };
+        let t_out = if offset == 0.0 && kept.is_none() {
+            Arc::clone(times)
+        } else {
+            column_from_fn(m, |j| times[source_index(j)] + offset)
+        };
         let (amin, amax) = a_out
             .par_iter()
             .fold(
@@ -400,15 +485,27 @@ impl Deskew {
                 || (f32::INFINITY, f32::NEG_INFINITY),
                 |p, q| (p.0.min(q.0), p.1.max(q.1)),
             );
+        // The other columns pass through: shared when nothing is dropped, else gathered.
+        let replaced = PointCloud {
+            alpha_deg: None,
+            range_m: None,
+            time_s: None,
+            ..cloud.clone()
+        };
         let out = PointCloud {
             frame: Frame::Rotation,
-            x,
-            y,
-            z,
             alpha_deg: Some(a_out),
             range_m: Some(r_out),
             time_s: Some(t_out),
-            ..base
+            ..match &kept {
+                None => PointCloud {
+                    x,
+                    y,
+                    z,
+                    ..replaced
+                },
+                Some(k) => replaced.select_with_xyz(k, x, y, z),
+            }
         };
         let samples = match &source {
             AlphaSource::Samples { t, .. } => {
@@ -659,6 +756,47 @@ mod tests {
             scans: 60,
             beams: 541,
         }
+    }
+
+    #[test]
+    fn nearby_sin_cos_and_hinted_interpolation_are_exact() {
+        // Angles that creep (beams of a sweep) and jump (a new telegram, a wrap).
+        let mut trig = NearbySinCos::new();
+        let mut worst: f64 = 0.0;
+        for i in 0..20_000 {
+            let angle = (i as f64 * 1.7e-4) % 7.0 - 3.0 + if i % 997 == 0 { 1.0 } else { 0.0 };
+            let (s, c) = trig.sin_cos(angle);
+            let (s0, c0) = angle.sin_cos();
+            worst = worst.max((s - s0).abs()).max((c - c0).abs());
+        }
+        assert!(worst < 1e-15, "{worst}");
+        // The hint never changes a value, whatever order the times come in.
+        let t: Vec<f64> = (0..50)
+            .map(|k| k as f64 * 0.04 + (k % 3) as f64 * 1e-3)
+            .collect();
+        let alpha: Vec<f64> = (0..50).map(|k| (k * k) as f64 * 0.1).collect();
+        let (t_last, alpha_last) = (t[49], alpha[49]);
+        let source = AlphaSource::Samples { t, alpha };
+        let mut segment = 0;
+        for i in 0..5000 {
+            let t = ((i * 7919) % 5000) as f64 * 4.0e-4 - 0.01;
+            let fresh = source.at(t, &mut 0);
+            assert_eq!(source.at(t, &mut segment), fresh, "t = {t}");
+            if i % 2 == 0 {
+                let t = t + 1e-5;
+                assert_eq!(source.at(t, &mut segment), source.at(t, &mut 0));
+            }
+        }
+        assert_eq!(
+            source.at(t_last, &mut segment),
+            Some(alpha_last),
+            "the last sample"
+        );
+        assert_eq!(
+            source.at(t_last + 1e-9, &mut segment),
+            None,
+            "never extrapolated"
+        );
     }
 
     #[test]
