@@ -76,10 +76,18 @@ pub struct BedCornersConfig {
     /// all) is measured at the inner edge of its top instead (metres, horizontal).
     #[serde(default = "d_top_only")]
     pub top_only_within_m: f64,
-    /// Measure walls whose inner face the sensor cannot see at the inner edge of their top
-    /// (assumes boards perpendicular to the floor). Off: such a wall is an error.
+    /// Measure walls whose inner face the sensor cannot see, or sees too sparsely (fewer
+    /// than `min_points` between floor and top), at the inner edge of their top (assumes
+    /// boards perpendicular to the floor). Off: such a wall is an error.
     #[serde(default)]
     pub top_only_walls: bool,
+    /// Fewest points a board's top strip needs to be measured from.
+    #[serde(default = "d_min_strip_points")]
+    pub min_strip_points: usize,
+}
+
+fn d_min_strip_points() -> usize {
+    60
 }
 
 fn d_top_only() -> f64 {
@@ -156,6 +164,9 @@ impl Stage for BedCorners {
         }
         if config.min_points < 10 {
             return Err(StageError::param("min_points", "must be at least 10"));
+        }
+        if config.min_strip_points < 10 {
+            return Err(StageError::param("min_strip_points", "must be at least 10"));
         }
         if config.trim_sigma.is_nan() || config.trim_sigma < 2.0 {
             return Err(StageError::param("trim_sigma", "must be at least 2"));
@@ -283,15 +294,18 @@ fn corners(fig: &[f64; 15]) -> [Vector3<f64>; 4] {
     std::array::from_fn(|i| Vector3::new(fig[3 * i], fig[3 * i + 1], fig[3 * i + 2]))
 }
 
-/// Each surface's points without its neighbours' parts (see `measure`). A surface that would
-/// keep too few points keeps its first-pass points (the fit then fails or passes on those).
+/// Each surface's points without its neighbours' parts (see `measure`), cut from its
+/// labelled points `labelled` (a cut is never made on a cut: see below). A surface that
+/// would keep too few points keeps its points of the previous pass, `previous`.
 ///
 /// The cuts are made on where each point's *beam* crosses the surface's plane, not on the
 /// point: the beam's direction is exact, the point is displaced along it by the range noise,
 /// and cutting on the noisy point (say, heights under the top edge) keeps the points whose
 /// error happens to move them inside the cut, which biases the fit (a ~1 mm tilt of a board).
+#[allow(clippy::too_many_arguments)]
 fn clean_groups(
-    groups: &[Vec<Vector3<f64>>],
+    labelled: &[Vec<Vector3<f64>>],
+    previous: &[Vec<Vector3<f64>>],
     planes: &[RayPlane],
     fig: &[f64; 15],
     edges: &[TopEdge],
@@ -318,7 +332,7 @@ fn clean_groups(
     // Clearance from neighbouring surfaces: well beyond the noise, far below a board's size.
     let clear = |p: &RayPlane| (4.0 * p.sigma_range_m).clamp(0.03, 0.08);
     let ends = [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)];
-    groups
+    labelled
         .par_iter()
         .enumerate()
         .map(|(k, g)| {
@@ -364,53 +378,149 @@ fn clean_groups(
             if kept.len() >= min_points {
                 kept
             } else {
-                g.clone()
+                previous[k].clone()
             }
         })
         .collect()
 }
 
-/// When the sensor is not on the bed's side of a wall's inner face, that face cannot be seen
-/// and the wall's label holds the board's top strip (and perhaps its outer face); when it is
-/// only just inside (`within` metres), the face is seen at grazing incidence, sparse and mixed
-/// with the strip. Either way: returns the strip's points (the densest 1 cm height layer near
-/// the top), else `None`.
-fn top_strip_if_hidden(
-    g: &[Vector3<f64>],
-    centre: &Vector3<f64>,
-    sensor: &Vector3<f64>,
-    within: f64,
-) -> Option<Vec<Vector3<f64>>> {
-    let mean = g.iter().sum::<Vector3<f64>>() / g.len() as f64;
-    let outward = Vector3::new(mean.x - centre.x, mean.y - centre.y, 0.0).try_normalize(1e-9)?;
-    let mut across: Vec<f64> = g.iter().map(|p| outward.dot(p)).collect();
-    let inner = median(&mut across);
-    if outward.dot(sensor) < inner - within {
-        return None;
-    }
-    let zmax = g.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max);
-    let bins = 60;
+/// The board's top strip in a wall's labelled points: the top-most dense 1 cm layer of
+/// heights above the floor (the strip, not the outer face below it, which seen from outside
+/// can hold more points per centimetre of height; dust above it is sparse). Returns the
+/// layer's height and its points (within 3 cm of it), or `None` when nothing is dense.
+fn top_layer(g: &[Vector3<f64>], floor: &RayPlane) -> Option<(f64, Vec<Vector3<f64>>)> {
+    let heights: Vec<f64> = g.iter().map(|p| floor.distance(p)).collect();
+    let hmax = heights.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let bin = 0.01;
+    let bins = ((hmax.max(0.0) / bin) as usize + 1).min(1000);
     let mut hist = vec![0usize; bins];
-    for p in g {
-        let b = ((zmax - p.z) / 0.01) as usize;
+    for &h in &heights {
+        let b = ((hmax - h) / bin) as usize;
         if b < bins {
             hist[b] += 1;
         }
     }
-    // The top-most dense layer: the strip, not the outer face below it (which, seen from
-    // outside, can hold more points per centimetre of height).
     let peak = *hist.iter().max()?;
     let top = (0..bins).find(|&b| hist[b] * 10 >= peak * 3)?;
-    let z_strip = zmax - (top as f64 + 0.5) * 0.01;
-    Some(
-        g.iter()
-            .filter(|p| (p.z - z_strip).abs() < 0.03)
+    // Centre the window on the layer (its top bin lies above the middle by the noise), so
+    // that it cuts the strip's noise symmetrically.
+    let mut h_strip = hmax - (top as f64 + 0.5) * bin;
+    for _ in 0..3 {
+        let mut inside: Vec<f64> = heights
+            .iter()
             .copied()
-            .collect(),
-    )
+            .filter(|h| (h - h_strip).abs() < 0.03)
+            .collect();
+        h_strip = median(&mut inside);
+    }
+    let strip = g
+        .iter()
+        .zip(&heights)
+        .filter(|(_, h)| (*h - h_strip).abs() < 0.03)
+        .map(|(p, _)| *p)
+        .collect();
+    Some((h_strip, strip))
+}
+
+/// How one wall is measured, decided once from its labelled points.
+struct WallView {
+    /// Its inner face cannot be used (the sensor is outside it, or sees it at so grazing an
+    /// incidence that too few beams reach it): measured at the inner edge of its top strip.
+    top_only: bool,
+    /// The points its plane is fitted to: the face between the floor and the top strip (a
+    /// first cut on the points' heights; the passes in `measure` refine it on the beams), or
+    /// for a top-only wall the strip.
+    points: Vec<Vector3<f64>>,
+    /// The top strip's points, when one is seen (the height falls back to it).
+    strip: Option<Vec<Vector3<f64>>>,
+    /// Height of the strip above the floor (metres): where the top edge is searched.
+    top_guess_m: f64,
+    /// For a wall whose inner face is hidden, the horizontal normal of its outer face when
+    /// that is seen well (its label's points below the strip fit a vertical plane): the yaw
+    /// of the inner edge, for a board of constant thickness.
+    outer_normal: Option<Vector3<f64>>,
 }
 
 impl BedCorners {
+    /// Splits a wall's labelled points into its face band and its top strip, and decides
+    /// whether the face can be used. The label holds the face, the board's top strip and the
+    /// floor's rim; fitting all of them at once (a grazing face has few points next to a
+    /// dense strip) tilts the plane by degrees, and the later passes cannot recover.
+    fn wall_view(
+        &self,
+        g: &[Vector3<f64>],
+        floor: &RayPlane,
+        centre: &Vector3<f64>,
+        model: FitModel,
+    ) -> WallView {
+        let c = &self.config;
+        let layer = top_layer(g, floor);
+        let top_guess_m = layer.as_ref().map_or_else(
+            || {
+                let mut h: Vec<f64> = g.iter().map(|p| floor.distance(p)).collect();
+                h.sort_by(f64::total_cmp);
+                h.get(((h.len() as f64) * 0.98) as usize)
+                    .copied()
+                    .unwrap_or(0.0)
+            },
+            |l| l.0,
+        );
+        let strip = layer.map(|l| l.1).filter(|s| s.len() >= c.min_strip_points);
+        let clear = (4.0 * floor.sigma_range_m).clamp(0.03, 0.08);
+        let band: Vec<Vector3<f64>> = g
+            .iter()
+            .filter(|p| {
+                let h = floor.distance(p);
+                h > clear && h < top_guess_m - clear
+            })
+            .copied()
+            .collect();
+        let mean = g.iter().sum::<Vector3<f64>>() / g.len().max(1) as f64;
+        let outward = Vector3::new(mean.x - centre.x, mean.y - centre.y, 0.0).try_normalize(1e-9);
+        let sensor = match model {
+            FitModel::Rays { sensor } => Some(Vector3::from(sensor)),
+            FitModel::Tls => None,
+        };
+        let face_hidden = match (sensor, outward) {
+            (Some(s), Some(out)) => {
+                let mut across: Vec<f64> = g.iter().map(|p| out.dot(p)).collect();
+                out.dot(&s) >= median(&mut across) - c.top_only_within_m
+            }
+            _ => false,
+        };
+        // Too few points on the face to fit it (after trimming: a grazing face's band also
+        // holds a neighbour's points), or too thin a band.
+        let band_fit = (band.len() >= c.min_points)
+            .then(|| fit_plane_model(&band, model, Vector3::zeros(), c.trim_sigma))
+            .flatten()
+            .filter(|p| p.used >= c.min_points && p.spread_m[1] >= c.min_spread_m);
+        let face_too_sparse = band_fit.is_none();
+        let top_only = c.top_only_walls
+            && sensor.is_some()
+            && strip.is_some()
+            && (face_hidden || face_too_sparse);
+        // Seen from outside, the band is the board's outer face.
+        let outer_normal = (top_only && face_hidden)
+            .then_some(band_fit.as_ref())
+            .flatten()
+            .filter(|p| p.normal.dot(&floor.normal).abs() < 0.05)
+            .map(|p| (p.normal - floor.normal * p.normal.dot(&floor.normal)).normalize());
+        WallView {
+            top_only,
+            points: if top_only {
+                strip.clone().unwrap_or_default()
+            } else if face_too_sparse {
+                // Too few points in the band: the fit then fails, naming the wall.
+                g.to_vec()
+            } else {
+                band
+            },
+            strip,
+            top_guess_m,
+            outer_normal,
+        }
+    }
+
     fn measure(
         &self,
         cloud: &PointCloud,
@@ -449,21 +559,46 @@ impl BedCorners {
             .into_par_iter()
             .map(|i| cloud.point(i))
             .collect();
-        // First pass on the labels as given; the second refits each surface without the
-        // parts that belong to its neighbours: a wall's top strip (horizontal, it would tilt
-        // the wall outward), the columns next to the perpendicular walls, and the floor's
-        // rim against the walls.
-        let mut groups = groups;
+        // Each wall's face band and top strip, from heights over a first floor plane.
+        let floor0 = fit_plane_model(&groups[FLOOR], model, Vector3::z(), c.trim_sigma)
+            .ok_or_else(|| StageError::failed("bed floor: its points do not define a plane"))?;
+        let beam_origin = match model {
+            FitModel::Rays { sensor } => Some(Vector3::from(sensor)),
+            FitModel::Tls => None,
+        };
+        let views: Vec<Option<WallView>> = groups
+            .par_iter()
+            .enumerate()
+            .map(|(k, g)| (k != FLOOR).then(|| self.wall_view(g, &floor0, &centre, model)))
+            .collect();
+        // What every pass cuts from: the labels, a top-only wall's strip.
+        let labelled: Vec<Vec<Vector3<f64>>> = groups
+            .into_iter()
+            .zip(&views)
+            .map(|(g, v)| match v {
+                Some(v) if v.top_only => v.points.clone(),
+                _ => g,
+            })
+            .collect();
+        let mut groups: Vec<Vec<Vector3<f64>>> = labelled
+            .iter()
+            .zip(&views)
+            .map(|(g, v)| v.as_ref().map_or_else(|| g.clone(), |v| v.points.clone()))
+            .collect();
+        // First pass on the face bands; the next ones refit each surface without the parts
+        // that belong to its neighbours, cut on the beams: the rest of a wall's top strip
+        // (horizontal, it would tilt the wall outward), the columns next to the perpendicular
+        // walls, and the floor's rim against the walls.
         let mut pass = 0;
         let mut last_sizes = vec![];
         let (fitted, fig, edges) = loop {
-            let fitted = self.fit_all(&groups, model, &centre, &every)?;
+            let fitted = self.fit_all(&groups, &views, model, &centre, &every)?;
             let params: [(Vector3<f64>, f64); 5] =
                 std::array::from_fn(|k| (fitted.planes[k].normal, fitted.planes[k].offset));
             let fig = figures_from(&params).ok_or_else(|| {
                 StageError::failed("bed corners: the floor and wall planes do not intersect in four corners (walls near parallel?)")
             })?;
-            let edges = self.edges(&fitted, &groups, &fig, &every, sensor)?;
+            let edges = self.edges(&fitted, &views, &fig, &every, sensor, model)?;
             pass += 1;
             // The first planes can be far off (a grazing board with its top strip in the
             // label tilts by degrees), so the cleaning is repeated until it settles.
@@ -472,11 +607,8 @@ impl BedCorners {
                 break (fitted, fig, edges);
             }
             last_sizes = sizes;
-            let beam_origin = match model {
-                FitModel::Rays { sensor } => Some(Vector3::from(sensor)),
-                FitModel::Tls => None,
-            };
             groups = clean_groups(
+                &labelled,
                 &groups,
                 &fitted.planes,
                 &fig,
@@ -506,7 +638,15 @@ impl BedCorners {
         let height_sigma =
             ((std::f64::consts::FRAC_PI_2 * mean_sigma2 / 4.0) + floor.covariance[(2, 2)]).sqrt();
 
-        let sig = self.propagate(planes, model, &groups, &centre, &every, range_offset_sigma)?;
+        let sig = self.propagate(
+            planes,
+            &views,
+            model,
+            &groups,
+            &centre,
+            &every,
+            range_offset_sigma,
+        )?;
         let figures = figures_in_mm(&fig, height);
         let sigma = figures_in_mm(&sig, height_sigma);
         for (name, value, range) in [
@@ -554,42 +694,36 @@ impl BedCorners {
         })
     }
 
-    /// The top edge of each wall (front, rear, left, right) from every beam near it.
+    /// The top edge of each wall (front, rear, left, right) from every beam near it; for a
+    /// wall seen from above only, or whose face too few beams reach near its top (a grazing
+    /// face), the height of its top strip.
     fn edges(
         &self,
         fitted: &Fitted,
-        groups: &[Vec<Vector3<f64>>],
+        views: &[Option<WallView>],
         fig: &[f64; 15],
         every: &[Vector3<f64>],
         sensor: Vector3<f64>,
+        model: FitModel,
     ) -> Result<Vec<TopEdge>, StageError> {
         let planes = &fitted.planes;
-        // Where to look for each top edge: high in the wall's own labelled points (the
-        // beams alone could find a coincidence far above the board).
-        let guesses: Vec<f64> = groups
-            .iter()
-            .map(|g| {
-                let mut h: Vec<f64> = g.iter().map(|p| planes[FLOOR].distance(p)).collect();
-                h.sort_by(f64::total_cmp);
-                h.get(((h.len() as f64) * 0.98) as usize)
-                    .copied()
-                    .unwrap_or(0.0)
-            })
-            .collect();
+        let floor = &planes[FLOOR];
+        let strip_height = |strip: &RayPlane, centroid: &Vector3<f64>| {
+            let on_strip = centroid - strip.normal * strip.distance(centroid);
+            TopEdge {
+                height_m: floor.distance(&on_strip),
+                sigma_m: (strip.covariance[(2, 2)] + floor.covariance[(2, 2)]).sqrt(),
+                beams: strip.used,
+            }
+        };
         let [a, b, c, d] = corners(fig);
         [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)]
             .par_iter()
             .map(|&(k, p0, p1)| {
                 if let Some((strip, centroid)) = &fitted.strips[k] {
-                    // Seen from above only: the strip's height over the floor at its centre.
-                    let on_strip = centroid - strip.normal * strip.distance(centroid);
-                    let floor = &planes[FLOOR];
-                    return Ok(TopEdge {
-                        height_m: floor.distance(&on_strip),
-                        sigma_m: (strip.covariance[(2, 2)] + floor.covariance[(2, 2)]).sqrt(),
-                        beams: strip.used,
-                    });
+                    return Ok(strip_height(strip, centroid));
                 }
+                let view = views[k].as_ref().expect("every wall has a view");
                 let along = (p1 - p0).normalize();
                 let (s0, s1) = (along.dot(&p0), along.dot(&p1));
                 // The board's interior part: beams near a corner see two boards.
@@ -598,17 +732,23 @@ impl BedCorners {
                     sensor,
                     face_normal: planes[k].normal,
                     face_offset: planes[k].offset,
-                    floor_normal: planes[FLOOR].normal,
-                    floor_offset: planes[FLOOR].offset,
+                    floor_normal: floor.normal,
+                    floor_offset: floor.offset,
                     along,
                     span: [s0 + inset, s1 - inset],
                     max_thickness_m: self.config.board_thickness_max_m,
                     sigma_range_m: planes[k].sigma_range_m.max(0.002),
-                    top_guess_m: guesses[k],
+                    top_guess_m: view.top_guess_m,
                 };
-                top_edge(every, &g).ok_or_else(|| {
+                let from_strip = || {
+                    let pts = view.strip.as_ref()?;
+                    let plane = fit_plane_model(pts, model, Vector3::z(), self.config.trim_sigma)?;
+                    let centroid = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+                    Some(strip_height(&plane, &centroid))
+                };
+                top_edge(every, &g).or_else(from_strip).ok_or_else(|| {
                     StageError::failed(format!(
-                        "{}: too few beams reach its top edge to measure the height",
+                        "{}: too few beams reach its top edge to measure the height, and no top strip is seen",
                         SURFACES[k].1
                     ))
                 })
@@ -619,6 +759,7 @@ impl BedCorners {
     fn fit_all(
         &self,
         groups: &[Vec<Vector3<f64>>],
+        views: &[Option<WallView>],
         model: FitModel,
         centre: &Vector3<f64>,
         every: &[Vector3<f64>],
@@ -629,13 +770,8 @@ impl BedCorners {
             .enumerate()
             .map(|(k, g)| {
                 let name = SURFACES[k].1;
-                if let (true, FitModel::Rays { sensor }) = (k != FLOOR && c.top_only_walls, model) {
-                    if let Some(strip) = top_strip_if_hidden(g, centre, &Vector3::from(sensor), c.top_only_within_m) {
-                        let tls = fit_plane(strip.iter().copied()).ok_or_else(|| {
-                            StageError::failed(format!("{name}: its top strip does not define a plane"))
-                        })?;
-                        return self.fit_hidden_wall(k, &strip, &tls.eigenvectors[2], model, centre, every);
-                    }
+                if let Some(view) = views[k].as_ref().filter(|v| v.top_only) {
+                    return self.fit_hidden_wall(k, g, view.outer_normal, model, centre, every);
                 }
                 let p = fit_plane_model(g, model, orient_hint(k, centre, g), c.trim_sigma)
                     .ok_or_else(|| StageError::failed(format!("{name}: its points do not define a plane")))?;
@@ -666,7 +802,7 @@ impl BedCorners {
         &self,
         k: usize,
         g: &[Vector3<f64>],
-        long_axis: &Vector3<f64>,
+        outer_normal: Option<Vector3<f64>>,
         model: FitModel,
         centre: &Vector3<f64>,
         every: &[Vector3<f64>],
@@ -681,12 +817,17 @@ impl BedCorners {
         let strip = fit_plane_model(g, model, Vector3::z(), c.trim_sigma).ok_or_else(|| {
             StageError::failed(format!("{name}: its top strip does not define a plane"))
         })?;
-        if g.len() < c.min_points {
+        if g.len() < c.min_strip_points {
             return Err(StageError::failed(format!(
-                "{name}: only {} points on its top (option min_points)",
+                "{name}: only {} points on its top (option min_strip_points)",
                 g.len()
             )));
         }
+        let long_axis = fit_plane(g.iter().copied())
+            .ok_or_else(|| {
+                StageError::failed(format!("{name}: its top strip does not define a plane"))
+            })?
+            .eigenvectors[2];
         let along = Vector3::new(long_axis.x, long_axis.y, 0.0).normalize();
         let mean = g.iter().sum::<Vector3<f64>>() / g.len() as f64;
         let mut outward = along.cross(&Vector3::z()).normalize();
@@ -710,24 +851,25 @@ impl BedCorners {
             along,
             span: [s0, s1],
             guess,
+            max_thickness_m: c.board_thickness_max_m,
             sigma_range_m: strip.sigma_range_m.max(0.002),
         };
-        let (edge, edge_sigma) = inner_edge(every, &geometry).ok_or_else(|| {
+        let edge = inner_edge(every, &geometry, outer_normal).ok_or_else(|| {
             StageError::failed(format!(
                 "{name}: too few beams reach its top strip to find its inner edge"
             ))
         })?;
-        // Orientation about the vertical from the strip's length: the edge's sigma over the
-        // strip's half length.
-        let yaw_sigma = edge_sigma / ((s1 - s0).max(0.1) / 2.0);
+        // Orientation about the vertical from the edge's ends: its sigma over the strip's
+        // half length.
+        let yaw_sigma = edge.sigma_m / ((s1 - s0).max(0.1) / 2.0);
         let wall = RayPlane {
-            normal: outward,
-            offset: edge,
-            tangent: [along, strip.normal],
+            normal: edge.outward,
+            offset: edge.offset,
+            tangent: [edge.along, strip.normal],
             covariance: nalgebra::Matrix3::from_diagonal(&Vector3::new(
                 yaw_sigma * yaw_sigma,
                 0.0,
-                edge_sigma * edge_sigma,
+                edge.sigma_m * edge.sigma_m,
             )),
             used: g.len(),
             sigma_range_m: strip.sigma_range_m,
@@ -740,9 +882,11 @@ impl BedCorners {
     /// 1-sigma of corners, length, width, omega: the five planes' covariances (independent
     /// fits) through a numerical Jacobian; plus, when the calibration's range offset is
     /// uncertain, the effect of shifting every range by its sigma (refit, difference).
+    #[allow(clippy::too_many_arguments)]
     fn propagate(
         &self,
         planes: &[RayPlane],
+        views: &[Option<WallView>],
         model: FitModel,
         groups: &[Vec<Vector3<f64>>],
         centre: &Vector3<f64>,
@@ -794,7 +938,7 @@ impl BedCorners {
                     .par_iter()
                     .map(|p| p + (p - s).normalize() * range_offset_sigma)
                     .collect();
-                let refit = self.fit_all(&shifted, model, centre, &shifted_every)?;
+                let refit = self.fit_all(&shifted, views, model, centre, &shifted_every)?;
                 let p: [(Vector3<f64>, f64); 5] =
                     std::array::from_fn(|k| (refit.planes[k].normal, refit.planes[k].offset));
                 if let Some(f1) = figures_from(&p) {
@@ -853,6 +997,7 @@ mod tests {
             board_thickness_max_m: d_thickness(),
             top_only_within_m: d_top_only(),
             top_only_walls: true,
+            min_strip_points: d_min_strip_points(),
         }
     }
 

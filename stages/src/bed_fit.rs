@@ -59,18 +59,44 @@ pub enum FitModel {
 }
 
 /// Fits a plane to `points`. `orient` is a direction the normal should point along
-/// (`normal . orient >= 0`). Outliers beyond `trim_sigma` robust sigmas are dropped once and
-/// the plane refitted. Returns `None` when fewer than 3 points or a degenerate set remain.
+/// (`normal . orient >= 0`). Outliers beyond `trim_sigma` robust sigmas are dropped and the
+/// plane refitted, first on orthogonal distances, then on the model's own residuals. Returns
+/// `None` when fewer than 3 points or a degenerate set remain.
 pub fn fit_plane_model(
     points: &[Vector3<f64>],
     model: FitModel,
     orient: Vector3<f64>,
     trim_sigma: f64,
 ) -> Option<RayPlane> {
-    let (mut normal, mut offset) = solve(points, model, orient)?;
-    let mut kept = points.to_vec();
-    // Two trimming passes with a robust (MAD) scale: dust and stray points of a neighbouring
-    // surface that slipped into the label must not pull the plane.
+    // The beam model's residual (orthogonal distance / cos of the incidence) can be lowered
+    // by tilting the plane away from the beams: on a face seen at grazing incidence a few
+    // stray points of a neighbouring surface, with residuals amplified by 1 / cos, would pull
+    // it by degrees before they could be trimmed. So the set is cleaned on a plain fit first.
+    let start = solve(points, FitModel::Tls, orient)?;
+    let (kept, start) = trimmed(points, points, FitModel::Tls, orient, trim_sigma, start)?;
+    if model == FitModel::Tls {
+        return finish(&kept, model, start.0, start.1);
+    }
+    let start = solve(&kept, model, orient)?;
+    let (kept, (normal, offset)) = trimmed(points, &kept, model, orient, trim_sigma, start)?;
+    finish(&kept, model, normal, offset)
+}
+
+/// A plane as (unit normal, offset): `normal . p = offset`.
+type Plane = (Vector3<f64>, f64);
+
+/// Up to two trimming passes with a robust (MAD) scale of `model`'s residuals: each keeps
+/// the points of `points` within `trim_sigma` scales of the current plane and refits. Dust
+/// and stray points of a neighbouring surface that slipped into the label must not pull it.
+fn trimmed(
+    points: &[Vector3<f64>],
+    kept: &[Vector3<f64>],
+    model: FitModel,
+    orient: Vector3<f64>,
+    trim_sigma: f64,
+    (mut normal, mut offset): Plane,
+) -> Option<(Vec<Vector3<f64>>, Plane)> {
+    let mut kept = kept.to_vec();
     for _ in 0..2 {
         let residuals: Vec<f64> = points
             .par_iter()
@@ -90,7 +116,7 @@ pub fn fit_plane_model(
         kept = next;
         (normal, offset) = solve(&kept, model, orient)?;
     }
-    finish(&kept, model, normal, offset)
+    Some((kept, (normal, offset)))
 }
 
 fn beam(p: &Vector3<f64>, model: FitModel) -> Option<Vector3<f64>> {
@@ -404,24 +430,69 @@ pub struct StripGeometry {
     /// Unit direction along the board and the span (min, max) used along it.
     pub along: Vector3<f64>,
     pub span: [f64; 2],
-    /// Starting estimate of the inner edge (`outward . p`), metres.
+    /// Starting estimate of the inner edge (`outward . p`), metres: beams crossing from
+    /// 10 cm inside it to 10 cm beyond the thickest board are used.
     pub guess: f64,
+    /// Thickest board top considered (metres).
+    pub max_thickness_m: f64,
     pub sigma_range_m: f64,
 }
 
-/// The inner edge of a board's top strip (`outward . p` of the edge, metres) and an
-/// approximate 1-sigma, when the sensor sits outside the board's inner face and sees only its
-/// top. Same principle as [`top_edge`]: each beam's direction is exact, so where it crosses
-/// the strip's plane is known without noise; for an edge at `X` a beam crossing at
-/// `outward . q >= X` must return the strip's range, one crossing inside the bed must pass
-/// it and return from further away. `X` minimises the truncated squared misfit over the beams
-/// within 10 cm of the starting estimate.
-pub fn inner_edge(points: &[Vector3<f64>], g: &StripGeometry) -> Option<(f64, f64)> {
+/// The inner edge of a board's top strip found by [`inner_edge`].
+#[derive(Clone, Debug)]
+pub struct InnerEdge {
+    /// Horizontal unit vector across the board, out of the bed (the given one turned by
+    /// the edge's yaw), and the unit direction along the edge.
+    pub outward: Vector3<f64>,
+    pub along: Vector3<f64>,
+    /// `outward . p` of the edge (metres) and its approximate 1-sigma.
+    pub offset: f64,
+    pub sigma_m: f64,
+}
+
+/// The inner edge of a board's top strip, a line across which the beams change from passing
+/// into the bed to landing on the strip, when the sensor cannot use the board's inner face
+/// and sees its top. Same principle as [`top_edge`]: each beam's direction is exact, so
+/// where it crosses the strip's plane is known without noise. A beam crossing the plane on
+/// the strip, between its inner edge and its outer edge, must return the strip's range; one
+/// crossing beyond the outer edge (to the outer face, the ground) must return from further
+/// away, and so must one crossing inside the bed: when the sensor is outside the board it
+/// goes on into the bed, when it is inside it meets the inner face below the edge (taken
+/// perpendicular to the strip), at a range that grows from the strip's as it crosses further
+/// from the edge (a beam just inside the edge returns almost the strip's range: counting it
+/// as on the strip would move the edge inward by several millimetres).
+///
+/// 1. For a given yaw of the edge, a first strip is the interval of crossings with the
+///    least truncated squared misfit (inner face ignored): with the beams sorted by where
+///    they cross, a maximum-sum run of each beam's gain (its misfit outside the interval
+///    minus inside), so both edges are found exactly, not on a grid.
+/// 2. The yaw is `yaw_outward` when given (e.g. the board's outer face), else the one whose
+///    run gains most within 1 degree of the given axes (the middle of the near-best ones):
+///    every beam along the whole strip takes part.
+/// 3. The inner edge is refined with the full misfit, inner face included.
+pub fn inner_edge(
+    points: &[Vector3<f64>],
+    g: &StripGeometry,
+    yaw_outward: Option<Vector3<f64>>,
+) -> Option<InnerEdge> {
     struct Beam {
-        range: f64,
-        strip_range: f64,
+        /// Where it crosses the strip's plane: across (from `guess`) and along (from the
+        /// span's middle), metres.
         across: f64,
+        along: f64,
+        /// Measured range minus the range to the strip's plane (metres).
+        r: f64,
+        /// Its direction's components along `outward` and `along`.
+        d_out: f64,
+        d_along: f64,
+        /// Misfit outside the strip minus on it, inner face ignored.
+        gain: f64,
     }
+    let cap = 3.0 * g.sigma_range_m;
+    let cap2 = cap * cap;
+    let mid = 0.5 * (g.span[0] + g.span[1]);
+    // Outside the strip a beam must pass it; one that stops short (dust) misfits either way.
+    let passing = |r: f64| if r > cap { 0.0 } else { cap2 };
     let beams: Vec<Beam> = points
         .par_iter()
         .filter_map(|p| {
@@ -436,65 +507,154 @@ pub fn inner_edge(points: &[Vector3<f64>], g: &StripGeometry) -> Option<(f64, f6
             let strip_range = (g.strip_offset - g.strip_normal.dot(&g.sensor)) / cos;
             let q = g.sensor + dir * strip_range;
             let a = g.along.dot(&q);
-            let across = g.outward.dot(&q);
-            (strip_range > 0.0
-                && a >= g.span[0]
-                && a <= g.span[1]
-                && (across - g.guess).abs() < 0.1)
-                .then_some(Beam {
-                    range,
-                    strip_range,
-                    across,
-                })
+            let across = g.outward.dot(&q) - g.guess;
+            if strip_range <= 0.0
+                || a < g.span[0]
+                || a > g.span[1]
+                || across < -0.1
+                || across > g.max_thickness_m + 0.1
+            {
+                return None;
+            }
+            let r = range - strip_range;
+            Some(Beam {
+                across,
+                along: a - mid,
+                r,
+                d_out: g.outward.dot(&dir),
+                d_along: g.along.dot(&dir),
+                gain: passing(r) - (r * r).min(cap2),
+            })
         })
         .collect();
-    let cap = 3.0 * g.sigma_range_m;
-    let on_strip = beams
-        .iter()
-        .filter(|b| (b.range - b.strip_range).abs() < cap)
-        .count();
-    if on_strip < 20 {
+    if beams.iter().filter(|b| b.gain > 0.0).count() < 20 {
         return None;
     }
-    let cost = |x: f64| -> f64 {
-        beams
+    // The best run at yaw `psi` (radians): (gain, inner edge, outer edge) across the turned
+    // axis, each midway between the run's end beam and its neighbour outside.
+    let run = |psi: f64| -> (f64, f64, f64) {
+        let (s, c) = psi.sin_cos();
+        let mut turned: Vec<(f64, f64)> = beams
             .iter()
-            .map(|b| {
-                // No outer limit: beams beyond the board's outer edge (its outer face, the
-                // ground) are on the same side of every candidate, so they add a constant.
-                if b.across >= x {
-                    let r = b.range - b.strip_range;
-                    (r * r).min(cap * cap)
-                } else if b.range > b.strip_range + cap {
-                    0.0
+            .map(|b| (c * b.across + s * b.along, b.gain))
+            .collect();
+        turned.sort_by(|p, q| p.0.total_cmp(&q.0));
+        let (mut best, mut best_run, mut sum, mut start) = (f64::NEG_INFINITY, (0, 0), 0.0, 0);
+        for (i, b) in turned.iter().enumerate() {
+            if sum <= 0.0 {
+                sum = 0.0;
+                start = i;
+            }
+            sum += b.1;
+            if sum > best {
+                best = sum;
+                best_run = (start, i);
+            }
+        }
+        let (i0, i1) = best_run;
+        let inner = match i0 {
+            0 => turned[0].0,
+            i => 0.5 * (turned[i - 1].0 + turned[i].0),
+        };
+        let outer = turned
+            .get(i1 + 1)
+            .map_or(turned[i1].0, |b| 0.5 * (b.0 + turned[i1].0));
+        (best, inner, outer)
+    };
+    let psi = match yaw_outward {
+        Some(w) => {
+            let w = w * w.dot(&g.outward).signum();
+            w.dot(&g.along).atan2(w.dot(&g.outward))
+        }
+        None => {
+            // Coarse then fine; the middle of the yaws within half a beam's gain of the best
+            // (the gain is flat over a range of yaws that the beams cannot tell apart).
+            let search = |lo: f64, hi: f64, steps: usize| -> f64 {
+                let step = (hi - lo) / steps as f64;
+                let gains: Vec<(f64, f64)> = (0..=steps)
+                    .into_par_iter()
+                    .map(|i| {
+                        let psi = lo + i as f64 * step;
+                        (run(psi).0, psi)
+                    })
+                    .collect();
+                let top = gains.iter().map(|g| g.0).fold(f64::NEG_INFINITY, f64::max);
+                let near: Vec<f64> = gains
+                    .iter()
+                    .filter(|g| g.0 >= top - 0.5 * cap2)
+                    .map(|g| g.1)
+                    .collect();
+                let (lo, hi) = near
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |a, &p| {
+                        (a.0.min(p), a.1.max(p))
+                    });
+                0.5 * (lo + hi)
+            };
+            let degree = 1f64.to_radians();
+            let coarse = search(-degree, degree, 40);
+            search(coarse - 0.1 * degree, coarse + 0.1 * degree, 100)
+        }
+    };
+    let (_, first, outer) = run(psi);
+    let (s, c) = psi.sin_cos();
+    // 3. The full misfit near the first edge, the inner face below it included.
+    let near: Vec<(f64, &Beam)> = beams
+        .iter()
+        .map(|b| (c * b.across + s * b.along, b))
+        .filter(|(x, _)| (x - first).abs() < 0.03 && *x < outer)
+        .collect();
+    let cost = |edge: f64| -> f64 {
+        near.iter()
+            .map(|(x, b)| {
+                if *x >= edge {
+                    (b.r * b.r).min(cap2)
                 } else {
-                    cap * cap
+                    let d_out = c * b.d_out + s * b.d_along;
+                    if d_out > 1e-6 {
+                        // Toward the board: it meets the inner face this much further on.
+                        let extra = (edge - x) / d_out;
+                        ((b.r - extra).powi(2)).min(cap2)
+                    } else {
+                        passing(b.r)
+                    }
                 }
             })
             .sum()
     };
-    let search = |lo: f64, hi: f64, step: f64| -> f64 {
-        let n = ((hi - lo) / step).round() as usize;
-        (0..=n)
-            .into_par_iter()
-            .map(|i| lo + i as f64 * step)
-            .map(|x| (cost(x), x))
-            .reduce(
-                || (f64::INFINITY, 0.0),
-                |a, b| if b.0 < a.0 { b } else { a },
-            )
-            .1
-    };
-    let coarse = search(g.guess - 0.08, g.guess + 0.08, 0.001);
-    let x = search(coarse - 0.0015, coarse + 0.0015, 0.0001);
+    let steps = 120;
+    let (lo, step) = (first - 0.008, 0.0001);
+    let costs: Vec<(f64, f64)> = (0..=steps)
+        .into_par_iter()
+        .map(|i| {
+            let e = lo + i as f64 * step;
+            (cost(e), e)
+        })
+        .collect();
+    let least = costs.iter().map(|c| c.0).fold(f64::INFINITY, f64::min);
+    let best: Vec<f64> = costs
+        .iter()
+        .filter(|c| c.0 <= least + 1e-12)
+        .map(|c| c.1)
+        .collect();
+    let edge = 0.5 * (best[0] + best[best.len() - 1]);
+    let outward = g.outward * c + g.along * s;
+    let along = g.along * c - g.outward * s;
     // Approximate 1-sigma: the beams within 1 cm of the edge locate it to about their
     // spacing across it each (a documented approximation).
-    let pinning = beams
+    let pinning = near
         .iter()
-        .filter(|b| (b.across - x).abs() < 0.01)
+        .filter(|(x, _)| (x - edge).abs() < 0.01)
         .count()
         .max(1);
-    Some((x, (0.02 / pinning as f64).max(0.0003)))
+    // `edge` is measured from the point `guess` across, the span's middle along.
+    let offset = outward.dot(&(g.outward * g.guess + g.along * mid)) + edge;
+    Some(InnerEdge {
+        outward,
+        along,
+        offset,
+        sigma_m: (0.02 / pinning as f64).max(0.0003),
+    })
 }
 
 #[cfg(test)]
