@@ -55,6 +55,7 @@ fn scenes_of_one_site_share_the_mounting_and_the_calibration_target_defines_w_as
                 "bay-light-truck.yaml",
                 "bay-heavy-truck.yaml",
                 "bay-foam-bed.yaml",
+                "bench-heavy-truck-25s.yaml",
             ][..],
         ),
     ] {

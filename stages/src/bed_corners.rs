@@ -124,7 +124,7 @@ const SURFACES: [(u8, &str); 5] = [
     (labels::WALL_LEFT, "left wall"),
     (labels::WALL_RIGHT, "right wall"),
 ];
-/// Fit / clean rounds at most (they usually settle in three).
+/// Fit / clean rounds at most (they usually settle in three or four).
 const MAX_PASSES: usize = 5;
 const FLOOR: usize = 0;
 const FRONT: usize = 1;
@@ -308,7 +308,7 @@ fn clean_groups(
     previous: &[Vec<Vector3<f64>>],
     planes: &[RayPlane],
     fig: &[f64; 15],
-    edges: &[TopEdge],
+    tops: &[f64; 5],
     min_points: usize,
     sensor: Option<Vector3<f64>>,
     hidden: [bool; 5],
@@ -355,10 +355,6 @@ fn clean_groups(
                     .iter()
                     .position(|&w| w == k)
                     .unwrap()];
-                let edge = &edges[[FRONT, REAR, LEFT, RIGHT]
-                    .iter()
-                    .position(|&w| w == k)
-                    .unwrap()];
                 let along = (p1 - p0).normalize();
                 let (s0, s1) = (along.dot(&p0), along.dot(&p1));
                 let margin = clear(&planes[k]) + 0.02;
@@ -369,7 +365,7 @@ fn clean_groups(
                         let h = floor.distance(&q);
                         s > s0 + margin
                             && s < s1 - margin
-                            && h < edge.height_m - margin
+                            && h < tops[k] - margin
                             && h > clear(floor)
                     })
                     .copied()
@@ -590,34 +586,41 @@ impl BedCorners {
         // (horizontal, it would tilt the wall outward), the columns next to the perpendicular
         // walls, and the floor's rim against the walls.
         let mut pass = 0;
-        let mut last_sizes = vec![];
-        let (fitted, fig, edges) = loop {
+        let mut last: Option<[f64; 15]> = None;
+        // Each wall's top for the cuts: its strip's height (the cut keeps a margin of several
+        // centimetres, so the top edge proper is measured only once, at the end).
+        let tops: [f64; 5] =
+            std::array::from_fn(|k| views[k].as_ref().map_or(0.0, |v| v.top_guess_m));
+        let (fitted, fig) = loop {
             let fitted = self.fit_all(&groups, &views, model, &centre, &every)?;
             let params: [(Vector3<f64>, f64); 5] =
                 std::array::from_fn(|k| (fitted.planes[k].normal, fitted.planes[k].offset));
             let fig = figures_from(&params).ok_or_else(|| {
                 StageError::failed("bed corners: the floor and wall planes do not intersect in four corners (walls near parallel?)")
             })?;
-            let edges = self.edges(&fitted, &views, &fig, &every, sensor, model)?;
             pass += 1;
-            // The first planes can be far off (a grazing board with its top strip in the
-            // label tilts by degrees), so the cleaning is repeated until it settles.
-            let sizes: Vec<usize> = groups.iter().map(|g| g.len()).collect();
-            if pass == MAX_PASSES || (pass > 1 && sizes == last_sizes) {
-                break (fitted, fig, edges);
+            // The cleaning is repeated until the figures settle to 0.1 mm (and 1e-4 deg), far
+            // under their sigma; the cut moves a few of the floor's many points on every
+            // pass, so they may not settle any closer.
+            let settled = last
+                .as_ref()
+                .is_some_and(|l: &[f64; 15]| l.iter().zip(&fig).all(|(a, b)| (a - b).abs() < 1e-4));
+            if pass == MAX_PASSES || settled {
+                break (fitted, fig);
             }
-            last_sizes = sizes;
+            last = Some(fig);
             groups = clean_groups(
                 &labelled,
                 &groups,
                 &fitted.planes,
                 &fig,
-                &edges,
+                &tops,
                 self.config.min_points,
                 beam_origin,
                 fitted.hidden(),
             );
         };
+        let edges = self.edges(&fitted, &views, &fig, &every, sensor, model)?;
         let planes = &fitted.planes;
         let floor = &planes[FLOOR];
         let mut wall_heights = serde_json::Map::new();

@@ -72,12 +72,12 @@ pub fn fit_plane_model(
     // by tilting the plane away from the beams: on a face seen at grazing incidence a few
     // stray points of a neighbouring surface, with residuals amplified by 1 / cos, would pull
     // it by degrees before they could be trimmed. So the set is cleaned on a plain fit first.
-    let start = solve(points, FitModel::Tls, orient)?;
+    let start = solve(points, FitModel::Tls, orient, None)?;
     let (kept, start) = trimmed(points, points, FitModel::Tls, orient, trim_sigma, start)?;
     if model == FitModel::Tls {
         return finish(&kept, model, start.0, start.1);
     }
-    let start = solve(&kept, model, orient)?;
+    let start = solve(&kept, model, orient, Some(start))?;
     let (kept, (normal, offset)) = trimmed(points, &kept, model, orient, trim_sigma, start)?;
     finish(&kept, model, normal, offset)
 }
@@ -114,7 +114,7 @@ fn trimmed(
             break;
         }
         kept = next;
-        (normal, offset) = solve(&kept, model, orient)?;
+        (normal, offset) = solve(&kept, model, orient, Some((normal, offset)))?;
     }
     Some((kept, (normal, offset)))
 }
@@ -196,24 +196,32 @@ fn normal_equations(
         )
 }
 
+/// The plane of `points` under `model`: TLS, or Gauss-Newton on the beam residuals from
+/// `start` (or from the TLS plane).
 fn solve(
     points: &[Vector3<f64>],
     model: FitModel,
     orient: Vector3<f64>,
-) -> Option<(Vector3<f64>, f64)> {
-    let tls = fit_plane(points.iter().copied())?;
-    let (mut n, mut c) = oriented(tls.normal, tls.offset, &orient);
+    start: Option<Plane>,
+) -> Option<Plane> {
+    let (mut n, mut c) = match (model, start) {
+        (FitModel::Rays { .. }, Some(start)) => start,
+        _ => {
+            let tls = fit_plane(points.iter().copied())?;
+            oriented(tls.normal, tls.offset, &orient)
+        }
+    };
     if model == FitModel::Tls {
         return Some((n, c));
     }
-    // Gauss-Newton from the TLS plane; the problem is nearly linear, a few steps converge.
+    // The problem is nearly linear: a few steps converge (to 1e-9 rad and 10 nm).
     for _ in 0..8 {
         let basis = tangent_basis(&n);
         let (jtj, jtr, _) = normal_equations(points, &n, c, &basis, model);
         let step = jtj.try_inverse()? * (-jtr);
         n = (n + basis[0] * step[0] + basis[1] * step[1]).normalize();
         c += step[2];
-        if step[0].abs() < 1e-12 && step[1].abs() < 1e-12 && step[2].abs() < 1e-10 {
+        if step[0].abs() < 1e-9 && step[1].abs() < 1e-9 && step[2].abs() < 1e-8 {
             break;
         }
     }
@@ -402,8 +410,9 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
             )
             .1
     };
-    let coarse = search(guess - 0.1, guess + 0.1, 0.002);
-    let t = search(coarse - 0.003, coarse + 0.003, 0.0002);
+    let coarse = search(guess - 0.1, guess + 0.1, 0.004);
+    let medium = search(coarse - 0.005, coarse + 0.005, 0.0005);
+    let t = search(medium - 0.0006, medium + 0.0006, 0.0001);
     // 1-sigma from the beams that pin the edge: those crossing the face within the noise
     // footprint of it (a documented approximation, not a full likelihood curvature).
     let pinning = near

@@ -482,7 +482,7 @@ impl SegmentBed {
     /// Yaw search: the heading that makes the truck sharpest in plan view.
     fn heading(&self, truck: &[(Vector3<f64>, f64)]) -> Result<BedFrame, StageError> {
         let c = &self.config;
-        let stride = (truck.len() / 150_000).max(1);
+        let stride = (truck.len() / 60_000).max(1);
         let pts: Vec<Vector2<f64>> = truck
             .iter()
             .step_by(stride)
@@ -506,7 +506,7 @@ impl SegmentBed {
                 }
             }
         };
-        let sharpness = |yaw: f64| -> f64 {
+        let sharpness = |pts: &[Vector2<f64>], yaw: f64| -> f64 {
             let (s, co) = yaw.sin_cos();
             let f = Vector2::new(co * base.x - s * base.y, s * base.x + co * base.y);
             let l = Vector2::new(-f.y, f.x);
@@ -517,12 +517,12 @@ impl SegmentBed {
             let hv = histogram(pts.iter().map(|p| (p - centre).dot(&l)), -reach, bin, n);
             hu.iter().chain(&hv).map(|x| x * x).sum()
         };
-        let best = |lo: f64, hi: f64, step: f64| -> f64 {
+        let best = |pts: &[Vector2<f64>], lo: f64, hi: f64, step: f64| -> f64 {
             let steps = ((hi - lo) / step).round() as usize;
             (0..=steps)
                 .into_par_iter()
                 .map(|i| lo + i as f64 * step)
-                .map(|y| (sharpness(y), y))
+                .map(|y| (sharpness(pts, y), y))
                 .reduce(
                     || (f64::NEG_INFINITY, 0.0),
                     |a, b| if b.0 > a.0 { b } else { a },
@@ -530,8 +530,12 @@ impl SegmentBed {
                 .1
         };
         let max = c.max_yaw_deg.to_radians();
-        let coarse = best(-max, max, 0.25f64.to_radians());
+        // The coarse steps on a fifth of the points (the boards stand out in plan view
+        // with far fewer), the fine ones on all.
+        let sparse: Vec<Vector2<f64>> = pts.iter().step_by(5).copied().collect();
+        let coarse = best(&sparse, -max, max, 0.25f64.to_radians());
         let yaw = best(
+            &pts,
             coarse - 0.3f64.to_radians(),
             coarse + 0.3f64.to_radians(),
             0.02f64.to_radians(),
