@@ -638,8 +638,9 @@ impl BedCorners {
         // Median of four ~ mean of the middle two: sqrt(pi/2)/2 of one wall's sigma, plus the
         // floor offset's own uncertainty (shared by all four heights).
         let mean_sigma2 = height_sigmas.iter().map(|s| s * s).sum::<f64>() / 4.0;
-        let height_sigma =
-            ((std::f64::consts::FRAC_PI_2 * mean_sigma2 / 4.0) + floor.covariance[(2, 2)]).sqrt();
+        let height_sigma = ((std::f64::consts::FRAC_PI_2 * mean_sigma2 / 4.0)
+            + distance_variance(floor, &centre))
+        .sqrt();
 
         let sig = self.propagate(
             planes,
@@ -715,7 +716,10 @@ impl BedCorners {
             let on_strip = centroid - strip.normal * strip.distance(centroid);
             TopEdge {
                 height_m: floor.distance(&on_strip),
-                sigma_m: (strip.covariance[(2, 2)] + floor.covariance[(2, 2)]).sqrt(),
+                // Both planes' uncertainty where the strip is (their offsets alone are at
+                // W's origin, metres away: a tilt's lever arm would count there).
+                // (the floor's own share is added to the median height once).
+                sigma_m: distance_variance(strip, &on_strip).sqrt(),
                 beams: strip.used,
             }
         };
@@ -957,6 +961,13 @@ impl BedCorners {
     }
 }
 
+/// Variance of a plane's signed distance at point `p`, from its covariance (tangent
+/// rotations and offset, see [`RayPlane::perturbed`]).
+fn distance_variance(plane: &RayPlane, p: &Vector3<f64>) -> f64 {
+    let j = Vector3::new(plane.tangent[0].dot(p), plane.tangent[1].dot(p), -1.0);
+    (j.transpose() * plane.covariance * j)[(0, 0)].max(0.0)
+}
+
 /// Figures from the corner/length/width/omega vector `v` (A, B, C, D in metres, length and
 /// width in metres, omega in degrees) and a height in metres, as the report's millimetres.
 /// The same layout serves the values and their 1-sigma.
@@ -1061,6 +1072,37 @@ mod tests {
             let m = measure(corners_config(kind, sensor), cloud).unwrap();
             check(&m, &truth(&t), kind);
             assert_eq!(m.repark, t.yaw.to_degrees().abs() > 1.0, "{kind}");
+        }
+    }
+
+    /// A board right under the sensor (its face seen at grazing incidence, mixed in its
+    /// label with its top strip and the floor) and boards seen only from outside (the rear of
+    /// a light truck, the left board of the foam bed, whose outer face gives the yaw):
+    /// within the reported sigma like the rest, the hidden ones measured at their top strip.
+    #[test]
+    fn boards_under_or_beyond_the_sensor_are_measured() {
+        let cases = [
+            ("light", light(1.5, [0.0, 0.0]), [2.95, 6.95, 4.5], None),
+            (
+                "light",
+                light(1.5, [0.0, 0.0]),
+                [2.95, 7.18, 4.5],
+                Some("rear wall"),
+            ),
+            ("foam", foam(-0.8), [2.87, 2.2, 6.0], Some("left wall")),
+        ];
+        for (seed, (kind, t, sensor, hidden)) in cases.into_iter().enumerate() {
+            let cloud = segment(&t, scan(&t, &scan_spec(sensor, 30 + seed as u64)));
+            let m = measure(corners_config(kind, sensor), cloud)
+                .unwrap_or_else(|e| panic!("{kind} {sensor:?}: {e}"));
+            let above_only = &m.quality["seen_from_above_only"];
+            if let Some(wall) = hidden {
+                assert!(
+                    above_only.as_array().unwrap().iter().any(|w| w == wall),
+                    "{kind} {sensor:?}: {above_only}"
+                );
+            }
+            check(&m, &truth(&t), kind);
         }
     }
 

@@ -95,12 +95,15 @@ fn boxes(t: &TruckSpec, occluder: &Option<([f64; 3], [f64; 3])>) -> Vec<Aabb> {
             [hl + th + gap + 1.9, hw, top + 0.9],
         ));
         b.push(Aabb::new([-hl, -0.45, 0.45], [hl + 2.0, 0.45, f - 0.12]));
+        // Wheels 1 m tall, or up to the floor slab's underside when that is lower (they
+        // never reach into the bed).
+        let wheel_top = (f - 0.12).min(1.0);
         for &u in &[-hl + 0.8, hl - 0.5, hl + th + gap + 1.0] {
             for &side in &[-1.0, 1.0] {
                 let v0 = side * (hw - 0.1);
                 b.push(Aabb::new(
                     [u - 0.5, v0.min(v0 - side * 0.35), 0.0],
-                    [u + 0.5, v0.max(v0 - side * 0.35), 1.0],
+                    [u + 0.5, v0.max(v0 - side * 0.35), wheel_top],
                 ));
             }
         }

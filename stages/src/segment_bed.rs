@@ -10,7 +10,8 @@
 //!    chassis are straight lines in plan view only when the axes are aligned).
 //! 4. Bed floor: the densest height layer within `floor_height_m`; its largest connected
 //!    patch gives the bed's approximate interior. When the range includes the ground
-//!    (a bed standing on the floor), the interior comes from the wall-height points instead.
+//!    (a bed standing on the floor), the interior comes from the largest connected patch of
+//!    wall-height points instead.
 //! 5. Each inner wall: beyond each edge of the interior, the first dense vertical layer at
 //!    board height seen from inside (so the cab behind the front board, wheels and the
 //!    boards' outer faces are never taken for it), refined by plane fits.
@@ -369,7 +370,9 @@ impl SegmentBed {
                 .filter(|(_, _, h)| *h > c.floor_tolerance_m + 0.02 && *h < c.board_height_max_m)
                 .map(|&(u, v, _)| (u, v))
                 .collect();
-            (0.0, bounds_box(&slab, 0.02)?)
+            // The boards' ring is the largest connected patch at board height (dust and
+            // anything else standing on the ground in the region are apart from it).
+            (0.0, largest_patch_box(&slab, 0.1)?)
         } else {
             let lo = c.floor_height_m[0];
             let nb = ((c.floor_height_m[1] - lo) / bin).ceil() as usize;
