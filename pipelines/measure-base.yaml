@@ -36,6 +36,9 @@ stages:
     type: transform
     inputs: [deskew]
     calibration: ${calibration}
+  # No `sor` stage: segment_bed finds surfaces as dense layers and bed_corners trims each fit,
+  # so dust does not move the figures, and SOR would cost more than the rest of the pipeline
+  # (README, "Speed").
   segment:
     type: segment_bed
     inputs: [transform]
@@ -54,4 +57,7 @@ stages:
     width_mm: [1000, 3000]
     height_mm: [100, 1500]
     repark_omega_deg: 1.0
-    top_only_walls: true           # this bay's sensor is outside the trucks' left boards
+    # Boards whose inner face the sensor cannot see (it is outside them: the foam bed's left
+    # board in this bay) or sees too sparsely (a board right under it) are measured at the
+    # inner edge of their top strip.
+    top_only_walls: true
