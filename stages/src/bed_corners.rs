@@ -495,10 +495,13 @@ impl BedCorners {
             && sensor.is_some()
             && strip.is_some()
             && (face_hidden || face_too_sparse);
-        // Seen from outside, the band is the board's outer face.
-        let outer_normal = (top_only && face_hidden)
-            .then_some(band_fit.as_ref())
+        // Seen from outside, the band is the board's outer face; it gives only the yaw, so
+        // as many points as a strip needs will do (seen at grazing incidence they are few,
+        // but precise across the face).
+        let outer_normal = (top_only && face_hidden && band.len() >= c.min_strip_points)
+            .then(|| fit_plane_model(&band, model, Vector3::zeros(), c.trim_sigma))
             .flatten()
+            .filter(|p| p.used >= c.min_strip_points && p.spread_m[1] >= c.min_spread_m)
             .filter(|p| p.normal.dot(&floor.normal).abs() < 0.05)
             .map(|p| (p.normal - floor.normal * p.normal.dot(&floor.normal)).normalize());
         WallView {
