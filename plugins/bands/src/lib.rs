@@ -316,7 +316,8 @@ impl Wall {
 /// its top edge, outside the inner face).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Top {
-    /// None: the sensor sees the inner face, and the top beside it would tilt the face.
+    /// None (only a few mm beyond the face): the sensor sees the inner face, and the top
+    /// beside it would tilt the face.
     Drop,
     /// Its part next to the face (half the wall tolerance): the sensor position is unknown.
     Edge,
@@ -675,7 +676,8 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                     // inner side of the face counts.
                     let top_zone = p.z > walls[k].top_z - c.top_margin_m;
                     let outward = match tops[k] {
-                        Top::Drop if top_zone => 0.0,
+                        // The face's own scatter about its fitted plane, not the top beyond.
+                        Top::Drop if top_zone => c.wall_tolerance_m / 6.0,
                         Top::Whole if top_zone => c.board_thickness_max_m,
                         _ => 0.5 * c.wall_tolerance_m,
                     };
