@@ -17,10 +17,10 @@
 //!    heading is then re-estimated from the four wall normals and the pass repeated.
 //! 5. Labels from the fitted planes: wall = within `wall_tolerance_m` of an inner face, inside the
 //!    bed and between the floor and `board_height_max_m` (for a wall whose inner face the
-//!    sensor sees, with the sensor found from the points' ranges, its top surface is left out:
-//!    it would tilt the face); floor = near the floor plane and
-//!    inside the walls; cab = ahead of the front board above the floor; ground near the
-//!    ground layer; points labelled noise upstream stay noise. The five planes are returned.
+//!    sensor sees, with the sensor found from the points' ranges, the band is symmetric about
+//!    the face and its top surface is left out: it would tilt the face); floor = near the
+//!    floor plane and inside the walls; cab = ahead of the front board above the floor;
+//!    ground near the ground layer; points labelled noise upstream stay noise. The five planes are returned.
 
 #![deny(unsafe_code)]
 
@@ -86,7 +86,8 @@ pub struct Config {
     #[serde(default = "d_layer")]
     pub floor_tolerance_m: f64,
     /// Half thickness of a wall band around its inner face (metres; keep it below the board
-    /// thickness so the outer face stays out). Outside the face only half of it is used.
+    /// thickness so the outer face stays out). Outside the face only half of it is used,
+    /// except for a face the sensor sees (then the outer face is turned away from it).
     #[serde(default = "d_wall_band")]
     pub wall_tolerance_m: f64,
     /// How far beyond the floor's edge a wall is searched (metres).
@@ -671,13 +672,18 @@ fn segment(c: &Config, cloud: &CloudView<'_>) -> Result<Output, String> {
                         .enumerate()
                         .min_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
                         .expect("four walls");
-                    // Narrower outside the face: the outer face lies beyond it. The board's top
-                    // surface also starts there; where it is dropped, near the top edge only the
+                    // Outside the face, the outer face lies beyond it, but only a sensor outside
+                    // the wall sees that one: for a face the sensor sees, the band is symmetric,
+                    // since cutting the face's own range scatter on one side pulls a face fitted
+                    // to the labels inward (by mm on a far board, whose beams run nearly along
+                    // its normal). Elsewhere it is narrower outside. The board's top surface also
+                    // starts beyond the face; where it is dropped, near the top edge only the
                     // inner side of the face counts.
                     let top_zone = p.z > walls[k].top_z - c.top_margin_m;
                     let outward = match tops[k] {
                         // The face's own scatter about its fitted plane, not the top beyond.
                         Top::Drop if top_zone => c.wall_tolerance_m / 6.0,
+                        Top::Drop => c.wall_tolerance_m,
                         Top::Whole if top_zone => c.board_thickness_max_m,
                         _ => 0.5 * c.wall_tolerance_m,
                     };
