@@ -50,6 +50,27 @@ fn assert_names_file(err: &PluginError, path: &Path) {
     assert!(text.contains(&*file), "error does not name {file}: {text}");
 }
 
+/// Builds the `define` variant and returns the error its loading gives, with its path.
+fn load_error(dir: &Path, variant: &str, define: &str) -> (PluginError, PathBuf) {
+    let path = build(dir, variant, Some(define));
+    let err = plugin_host::load(&path).unwrap_err();
+    assert_names_file(&err, &path);
+    (err, path)
+}
+
+/// Builds the `define` variant, creates an instance and returns the error its segmenting a
+/// cloud of `points` points gives, with its path.
+fn segment_error(dir: &Path, variant: &str, define: &str, points: usize) -> (PluginError, PathBuf) {
+    let path = build(dir, variant, Some(define));
+    let instance = plugin_host::load(&path)
+        .unwrap()
+        .create(&serde_json::json!({}))
+        .unwrap();
+    let err = instance.segment(&cloud(points), None).unwrap_err();
+    assert_names_file(&err, &path);
+    (err, path)
+}
+
 #[test]
 fn a_correct_plugin_loads_once_runs_and_has_its_results_freed() {
     let dir = tempfile::tempdir().unwrap();
@@ -83,19 +104,16 @@ fn missing_file() {
 #[test]
 fn missing_symbol() {
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "nosym", Some("FAULT_MISSING_SYMBOL"));
-    let err = plugin_host::load(&path).unwrap_err();
+    let (err, _) = load_error(dir.path(), "nosym", "FAULT_MISSING_SYMBOL");
     assert!(matches!(err, PluginError::MissingSymbol { .. }), "{err}");
     assert!(err.to_string().contains("bedscan_plugin_v1"), "{err}");
-    assert_names_file(&err, &path);
 }
 
 #[test]
 fn wrong_abi_major_is_rejected_before_any_call() {
     // The plugin's create aborts the process: the test passing proves it was never called.
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "abi", Some("FAULT_WRONG_ABI"));
-    let err = plugin_host::load(&path).unwrap_err();
+    let (err, _) = load_error(dir.path(), "abi", "FAULT_WRONG_ABI");
     assert!(
         matches!(
             err,
@@ -108,26 +126,22 @@ fn wrong_abi_major_is_rejected_before_any_call() {
         "{err}"
     );
     assert!(err.to_string().contains("ABI 2.0"), "{err}");
-    assert_names_file(&err, &path);
 }
 
 #[test]
 fn a_descriptor_smaller_than_abi_1_0_is_rejected_before_any_call() {
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "small", Some("FAULT_SMALL_STRUCT"));
-    let err = plugin_host::load(&path).unwrap_err();
+    let (err, _) = load_error(dir.path(), "small", "FAULT_SMALL_STRUCT");
     assert!(
         matches!(err, PluginError::StructSize { found: 24, .. }),
         "{err}"
     );
-    assert_names_file(&err, &path);
 }
 
 #[test]
 fn a_null_function_pointer_is_rejected() {
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "nullfn", Some("FAULT_NULL_SEGMENT"));
-    let err = plugin_host::load(&path).unwrap_err();
+    let (err, _) = load_error(dir.path(), "nullfn", "FAULT_NULL_SEGMENT");
     assert!(matches!(err, PluginError::BadDescriptor { .. }), "{err}");
     assert!(err.to_string().contains("`segment` is NULL"), "{err}");
 }
@@ -152,30 +166,19 @@ fn create_error_carries_the_plugins_message() {
 #[test]
 fn segment_error_carries_the_plugins_message() {
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "segment", Some("FAULT_SEGMENT_ERROR"));
-    let instance = plugin_host::load(&path)
-        .unwrap()
-        .create(&serde_json::json!({}))
-        .unwrap();
-    let err = instance.segment(&cloud(7), None).unwrap_err();
+    let (err, _) = segment_error(dir.path(), "segment", "FAULT_SEGMENT_ERROR", 7);
     assert!(matches!(err, PluginError::Segment { .. }), "{err}");
     assert!(
         err.to_string()
             .contains("found no bed floor among 7 points"),
         "{err}"
     );
-    assert_names_file(&err, &path);
 }
 
 #[test]
 fn wrong_label_count_is_rejected_and_the_buffer_still_freed() {
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "count", Some("FAULT_LABEL_COUNT"));
-    let instance = plugin_host::load(&path)
-        .unwrap()
-        .create(&serde_json::json!({}))
-        .unwrap();
-    let err = instance.segment(&cloud(10), None).unwrap_err();
+    let (err, path) = segment_error(dir.path(), "count", "FAULT_LABEL_COUNT", 10);
     assert!(
         matches!(
             err,
@@ -192,19 +195,13 @@ fn wrong_label_count_is_rejected_and_the_buffer_still_freed() {
             .contains("returned 9 labels for a cloud of 10 points"),
         "{err}"
     );
-    assert_names_file(&err, &path);
     assert_eq!(outstanding(&path), 0);
 }
 
 #[test]
 fn unknown_label_is_rejected_with_its_value_and_position() {
     let dir = tempfile::tempdir().unwrap();
-    let path = build(dir.path(), "label", Some("FAULT_UNKNOWN_LABEL"));
-    let instance = plugin_host::load(&path)
-        .unwrap()
-        .create(&serde_json::json!({}))
-        .unwrap();
-    let err = instance.segment(&cloud(10), None).unwrap_err();
+    let (err, path) = segment_error(dir.path(), "label", "FAULT_UNKNOWN_LABEL", 10);
     assert!(
         matches!(
             err,
@@ -221,6 +218,5 @@ fn unknown_label_is_rejected_with_its_value_and_position() {
         err.to_string().contains("unknown label 42 at point 3"),
         "{err}"
     );
-    assert_names_file(&err, &path);
     assert_eq!(outstanding(&path), 0);
 }
