@@ -2,7 +2,9 @@
 //! floor and the four inner walls along the beams (`bed_fit`), intersects them into the
 //! corners A (front-left), B (rear-left), C (rear-right), D (front-right), takes length,
 //! width, the boards' height (robust top edge per wall, median over the walls) and omega, and
-//! propagates every fit's covariance to a 1-sigma per figure. The truck type's expected size
+//! propagates every fit's covariance to a 1-sigma per figure; the calibration's own
+//! uncertainty (W's yaw and origin, its range offset) is added to the figures it moves. The
+//! truck type's expected size
 //! ranges catch a wrong pipeline; a missing or too thin surface is an error naming it.
 
 use std::path::PathBuf;
@@ -50,7 +52,8 @@ pub struct BedCornersConfig {
     /// |omega| above which the truck must be re-parked (degrees).
     pub repark_omega_deg: f64,
     /// Calibration file (the calibration pipeline's output): gives the sensor position in W
-    /// for the beam-model fit. An upstream calibration input is used when this is empty.
+    /// for the beam-model fit, and the calibration's 1-sigma that the corners' and omega's
+    /// include. An upstream calibration input is used before it.
     #[serde(default)]
     pub calibration: String,
     /// Sensor (rotation centre) position in W, metres; overrides the calibration's.
@@ -115,6 +118,8 @@ pub struct BedCorners {
     config: BedCornersConfig,
     /// Sensor position from the options (sensor_position or the calibration file).
     sensor: Option<[f64; 3]>,
+    /// The calibration file of the `calibration` option, for its uncertainty.
+    calibration: Option<Arc<Calibration>>,
 }
 
 const SURFACES: [(u8, &str); 5] = [
@@ -177,13 +182,19 @@ impl Stage for BedCorners {
                 "min_spread_m and board_thickness_max_m must be positive",
             ));
         }
-        let mut sensor = config.sensor_position;
-        if sensor.is_none() && !config.calibration.is_empty() {
-            let path = PathBuf::from(&config.calibration);
-            sensor =
-                Calibration::load_for_build(&path, ctx)?.map(|cal| sensor_from_calibration(&cal));
-        }
-        Ok(BedCorners { config, sensor })
+        let calibration = if config.calibration.is_empty() {
+            None
+        } else {
+            Calibration::load_for_build(&PathBuf::from(&config.calibration), ctx)?.map(Arc::new)
+        };
+        let sensor = config
+            .sensor_position
+            .or_else(|| calibration.as_deref().map(sensor_from_calibration));
+        Ok(BedCorners {
+            config,
+            sensor,
+            calibration,
+        })
     }
 
     fn ports(&self) -> Ports {
@@ -211,11 +222,13 @@ impl Stage for BedCorners {
             }
             (PlaneFitMethod::Tls, _) => FitModel::Tls,
         };
-        let range_offset_sigma = input
-            .calibration_opt()
-            .map(|c| c.range_offset_sigma_m)
-            .unwrap_or(0.0);
-        let m = self.measure(cloud, model, range_offset_sigma)?;
+        // An upstream calibration input wins over the file of the `calibration` option.
+        let calibration = input.calibration_opt().or(self.calibration.as_ref());
+        let range_offset_sigma = calibration.map_or(0.0, |c| c.range_offset_sigma_m);
+        let mut m = self.measure(cloud, model, range_offset_sigma)?;
+        if let Some(frame) = calibration.and_then(|c| FrameSigma::of(c)) {
+            frame.add_to(&mut m);
+        }
         let summary = serde_json::to_value(&m).unwrap_or_default();
         Ok(Output {
             measurement: Some(Arc::new(m)),
@@ -971,6 +984,58 @@ fn distance_variance(plane: &RayPlane, p: &Vector3<f64>) -> f64 {
     (j.transpose() * plane.covariance * j)[(0, 0)].max(0.0)
 }
 
+/// The calibration's own 1-sigma, as `calibrate_321` writes it in the file's diagnostics
+/// (`sigma.axes_deg.x`, `sigma.origin_mm`): W itself is only known that well, so a corner in W
+/// and omega are uncertain by that much more than the bed fit alone says.
+struct FrameSigma {
+    /// Direction of W's x axis, radians. x lies in the ground plane, whose normal is known far
+    /// better (`axes_deg.z`), so this is a rotation about z: a yaw of the whole frame.
+    yaw_rad: f64,
+    /// W's origin, metres, along W's axes.
+    origin_m: [f64; 3],
+}
+
+impl FrameSigma {
+    fn of(cal: &Calibration) -> Option<FrameSigma> {
+        let sigma = cal.diagnostics.get("sigma")?;
+        let yaw_deg = sigma.get("axes_deg")?.get("x")?.as_f64()?;
+        let origin = sigma.get("origin_mm")?.as_array()?;
+        let origin_mm: Vec<f64> = origin.iter().filter_map(|v| v.as_f64()).collect();
+        let finite = yaw_deg.is_finite() && origin_mm.iter().all(|v| v.is_finite());
+        (origin_mm.len() == 3 && finite).then(|| FrameSigma {
+            yaw_rad: yaw_deg.to_radians(),
+            origin_m: [origin_mm[0] / 1e3, origin_mm[1] / 1e3, origin_mm[2] / 1e3],
+        })
+    }
+
+    /// Adds the frame's uncertainty to the corners' and omega's 1-sigma, treating the origin
+    /// and the yaw as independent (a yaw δ about W's origin moves a corner p by δ (-p_y, p_x)).
+    /// Length, width and height do not depend on the frame. The parts are kept in `quality`.
+    fn add_to(&self, m: &mut Measurement) {
+        let figures = m.figures.clone();
+        let corners = [
+            (&figures.a_mm, &mut m.sigma.a_mm),
+            (&figures.b_mm, &mut m.sigma.b_mm),
+            (&figures.c_mm, &mut m.sigma.c_mm),
+            (&figures.d_mm, &mut m.sigma.d_mm),
+        ];
+        let origin_mm = self.origin_m.map(|v| v * 1e3);
+        for (p, sigma) in corners {
+            let from_yaw = [p[1] * self.yaw_rad, p[0] * self.yaw_rad, 0.0];
+            for axis in 0..3 {
+                sigma[axis] = sigma[axis].hypot(origin_mm[axis]).hypot(from_yaw[axis]);
+            }
+        }
+        m.sigma.omega_deg = m.sigma.omega_deg.hypot(self.yaw_rad.to_degrees());
+        if let Some(quality) = m.quality.as_object_mut() {
+            quality.insert(
+                "calibration_sigma_included".into(),
+                json!({"yaw_deg": self.yaw_rad.to_degrees(), "origin_mm": origin_mm}),
+            );
+        }
+    }
+}
+
 /// Figures from the corner/length/width/omega vector `v` (A, B, C, D in metres, length and
 /// width in metres, omega in degrees) and a height in metres, as the report's millimetres.
 /// The same layout serves the values and their 1-sigma.
@@ -1191,5 +1256,58 @@ mod tests {
             err.contains("left wall") && (err.contains("too thin") || err.contains("points")),
             "{err}"
         );
+    }
+
+    #[test]
+    fn the_calibrations_sigma_widens_the_corners_and_omega_only() {
+        let mut cal = Calibration::from_world_from_rotation(nalgebra::Matrix4::identity());
+        assert!(
+            FrameSigma::of(&cal).is_none(),
+            "no diagnostics, nothing to add"
+        );
+        cal.diagnostics = json!({"sigma": {"axes_deg": {"x": 0.02, "y": 0.02, "z": 0.0003},
+                                           "origin_mm": [1.0, 2.0, 0.5]}});
+        let frame = FrameSigma::of(&cal).expect("sigma read from the diagnostics");
+        let one = |v: f64| BedFigures {
+            a_mm: [v; 3],
+            b_mm: [v; 3],
+            c_mm: [v; 3],
+            d_mm: [v; 3],
+            length_mm: v,
+            width_mm: v,
+            height_mm: v,
+            omega_deg: v * 1e-3,
+        };
+        let mut figures = one(0.0);
+        figures.a_mm = [3000.0, 4000.0, 1000.0];
+        let mut m = Measurement {
+            figures,
+            repark: false,
+            sigma: one(0.1),
+            source: "test".into(),
+            quality: json!({}),
+        };
+        frame.add_to(&mut m);
+        let yaw = 0.02f64.to_radians();
+        // A yaw about W's origin moves A by yaw * (-4000, 3000) mm; the origin adds its own.
+        let expect = [
+            (0.01 + 1.0 + (4000.0 * yaw).powi(2)).sqrt(),
+            (0.01 + 4.0 + (3000.0 * yaw).powi(2)).sqrt(),
+            (0.01f64 + 0.25).sqrt(),
+        ];
+        for axis in 0..3 {
+            assert!(
+                (m.sigma.a_mm[axis] - expect[axis]).abs() < 1e-9,
+                "{:?}",
+                m.sigma.a_mm
+            );
+        }
+        assert!((m.sigma.omega_deg - (1e-8f64 + 4e-4).sqrt()).abs() < 1e-12);
+        // The frame does not change sizes.
+        assert_eq!(
+            [m.sigma.length_mm, m.sigma.width_mm, m.sigma.height_mm],
+            [0.1; 3]
+        );
+        assert!(m.quality["calibration_sigma_included"]["yaw_deg"].is_number());
     }
 }
