@@ -606,6 +606,10 @@ mod tests {
         (means, keep)
     }
 
+    fn sor_on(pts: &[[f32; 3]], k: usize, std_ratio: f64) -> Result<SorResult, StageError> {
+        statistical_outliers(&cloud_of(pts), &SorParams { k, std_ratio })
+    }
+
     fn cloud_of(pts: &[[f32; 3]]) -> PointCloud {
         PointCloud::from_xyz(
             Frame::Unknown,
@@ -636,14 +640,7 @@ mod tests {
                 })
                 .collect();
             let (want_mean, want_keep) = brute_force(&pts, k, ratio);
-            let got = statistical_outliers(
-                &cloud_of(&pts),
-                &SorParams {
-                    k,
-                    std_ratio: ratio,
-                },
-            )
-            .unwrap();
+            let got = sor_on(&pts, k, ratio).unwrap();
             assert_eq!(
                 got.mean_distance, want_mean,
                 "seed {seed}: mean distances bit for bit"
@@ -669,14 +666,7 @@ mod tests {
         pts.extend([[0.55f32, 0.55, 0.3], [0.55, 0.55, 0.3], [3.0, -2.0, 1.0]]);
         for (k, ratio) in [(4, 1.0), (16, 0.2), (50, 1.0), (345, 0.0)] {
             let (want_mean, want_keep) = brute_force(&pts, k, ratio);
-            let got = statistical_outliers(
-                &cloud_of(&pts),
-                &SorParams {
-                    k,
-                    std_ratio: ratio,
-                },
-            )
-            .unwrap();
+            let got = sor_on(&pts, k, ratio).unwrap();
             assert_eq!(got.mean_distance, want_mean, "k {k}");
             assert_eq!(got.inlier, want_keep, "k {k}");
             // The grid holds the origin already; the copies, -0.0 and the pair merge.
@@ -687,14 +677,7 @@ mod tests {
             );
         }
         // k = 4: each origin copy has 300 zero-distance neighbours.
-        let got = statistical_outliers(
-            &cloud_of(&pts),
-            &SorParams {
-                k: 4,
-                std_ratio: 1.0,
-            },
-        )
-        .unwrap();
+        let got = sor_on(&pts, 4, 1.0).unwrap();
         assert_eq!(got.mean_distance[150], 0.0);
     }
 
@@ -704,14 +687,7 @@ mod tests {
         // is linear; scanning a 200k-point bucket per query would take minutes in debug.
         let mut pts: Vec<[f32; 3]> = vec![[1.0, 2.0, 3.0]; 200_000];
         pts.extend((0..1000).map(|i| [i as f32 * 0.01, 0.0, 0.0]));
-        let got = statistical_outliers(
-            &cloud_of(&pts),
-            &SorParams {
-                k: 8,
-                std_ratio: 1.0,
-            },
-        )
-        .unwrap();
+        let got = sor_on(&pts, 8, 1.0).unwrap();
         assert_eq!(got.unique_positions, 1001);
         assert!(got.mean_distance[..200_000].iter().all(|&d| d == 0.0));
         // Line points: 8 neighbours at 0.01..0.04 m on both sides, or one-sided at the ends.
@@ -721,25 +697,11 @@ mod tests {
     #[test]
     fn too_few_points_and_bad_coordinates_are_errors() {
         let pts = vec![[0.0f32, 0.0, 0.0]; 4];
-        let e = statistical_outliers(
-            &cloud_of(&pts),
-            &SorParams {
-                k: 4,
-                std_ratio: 1.0,
-            },
-        )
-        .unwrap_err();
+        let e = sor_on(&pts, 4, 1.0).unwrap_err();
         assert!(e.to_string().contains("needs at least 5"), "{e}");
         let mut pts = vec![[0.0f32, 0.0, 0.0]; 10];
         pts[7][1] = f32::NAN;
-        let e = statistical_outliers(
-            &cloud_of(&pts),
-            &SorParams {
-                k: 2,
-                std_ratio: 1.0,
-            },
-        )
-        .unwrap_err();
+        let e = sor_on(&pts, 2, 1.0).unwrap_err();
         assert!(e.to_string().contains("point 7"), "{e}");
         assert!(Sor::new(
             SorConfig {
