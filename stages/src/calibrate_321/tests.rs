@@ -383,19 +383,11 @@ fn accuracy_sweep() {
                     sigma["origin_total_mm"],
                     cal.range_offset_sigma_m * 1e3
                 );
-                worst = [
-                    worst[0].max(rot),
-                    worst[1].max(origin),
-                    worst[2].max(offset),
-                ];
+                worst = elementwise_max(worst, [rot, origin, offset]);
             }
         }
     }
-    println!(
-        "worst: rotation {:.5} deg, origin {:.3} mm, offset {:.3} mm",
-        worst[0], worst[1], worst[2]
-    );
-    assert!(worst[0] <= 0.02 && worst[1] <= 2.0 && worst[2] <= 1.0);
+    assert_within_issue_limits("worst", worst);
 }
 
 /// The shipped `pipelines/paper-table2.yaml` reproduces the paper (params substituted the
@@ -547,16 +539,22 @@ fn simulated_accuracy_sweep() {
             for seed in 1..6 {
                 let (rot, origin, offset, sigma) = simulated_errors(mode, seed, bias, 12.0);
                 println!("sim {mode:?} bias {} mm seed {seed}: rotation {rot:.5} deg, origin {origin:.3} mm (sigma {sigma} mm), offset error {offset:.3} mm", bias * 1e3);
-                worst = [
-                    worst[0].max(rot),
-                    worst[1].max(origin),
-                    worst[2].max(offset),
-                ];
+                worst = elementwise_max(worst, [rot, origin, offset]);
             }
         }
     }
+    assert_within_issue_limits("sim worst", worst);
+}
+
+fn elementwise_max(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|i| a[i].max(b[i]))
+}
+
+/// Prints the worst rotation (deg), origin (mm) and offset (mm) errors and checks them against
+/// the accuracy limits of the calibration issue (0.02 deg, 2 mm, 1 mm).
+fn assert_within_issue_limits(label: &str, worst: [f64; 3]) {
     println!(
-        "sim worst: rotation {:.5} deg, origin {:.3} mm, offset {:.3} mm",
+        "{label}: rotation {:.5} deg, origin {:.3} mm, offset {:.3} mm",
         worst[0], worst[1], worst[2]
     );
     assert!(worst[0] <= 0.02 && worst[1] <= 2.0 && worst[2] <= 1.0);
