@@ -143,20 +143,20 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
 #[test]
 fn demo_refuses_bad_arguments_with_a_clear_message() {
     let dir = tempfile::tempdir().unwrap();
-    let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
-        .current_dir(dir.path())
-        .args(["demo", "--speedup", "0.5", "--out"])
-        .arg(dir.path().join("x"))
-        .output()
-        .unwrap();
+    let demo = |option: [&str; 2], out: &str| {
+        Command::new(env!("CARGO_BIN_EXE_bedscan"))
+            .current_dir(dir.path())
+            .arg("demo")
+            .args(option)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .output()
+            .unwrap()
+    };
+    let run = demo(["--speedup", "0.5"], "x");
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("--speedup"));
-    let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
-        .current_dir(dir.path())
-        .args(["demo", "--truck-scene", "no/such/scene.yaml", "--out"])
-        .arg(dir.path().join("y"))
-        .output()
-        .unwrap();
+    let run = demo(["--truck-scene", "no/such/scene.yaml"], "y");
     assert_eq!(run.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(stderr.contains("no/such/scene.yaml"), "{stderr}");
