@@ -35,10 +35,13 @@
 //! tree leaves and stay in cache.
 //!
 //! **Speed.** The Morton order is cut into the leaves of an implicit octree (at most 64
-//! positions each). One k-nearest query and one radius query at a leaf's centre give a
-//! candidate set that holds the neighbours of every point of the leaf (see `block_means`),
-//! so the tree is descended about twice per 25 points instead of once per point; each point
-//! then picks its neighbours among the candidates by brute force.
+//! positions each). One radius query at a leaf's centre gives a candidate set that holds the
+//! neighbours of every point of the leaf (see `block_means`); its radius comes from the leaf's
+//! own positions, or for a leaf of fewer than `k + 1` positions from one k-nearest query, so
+//! the tree is descended about once per 25 points instead of once per point. Each point then
+//! picks its neighbours among the candidates by brute force: f32 distances to all of them
+//! (vectorised), the `k + 1` nearest in f32, and exact f64 distances only for those and the
+//! few others that f32 rounding could reorder.
 
 use std::num::NonZeroUsize;
 
@@ -220,14 +223,19 @@ const SPLIT_RATIO: f64 = 4.0;
 /// Reusable buffers of one worker.
 struct Scratch {
     query: kiddo::QueryScratch<kiddo::Eytzinger, f32, 3>,
+    /// Squared distances from the centre of the current block to its own positions.
+    own: Vec<f64>,
+    /// (f32 squared distance bits, position) of the tree's answer to the radius query.
+    found: Vec<(u32, u32)>,
     /// Candidate coordinates of the current block (structure of arrays) and positions.
     cand: [Vec<f32>; 3],
     cand_item: Vec<u32>,
     /// f32 squared distances from one point to every candidate (a vectorisable prefilter).
     coarse: Vec<f32>,
-    /// Indices into the candidates that pass the f32 prefilter.
-    passing: Vec<u32>,
-    /// (squared distance, position) of the candidates close enough to one point.
+    /// (f32 squared distance bits, index into the candidates) of those that pass the f32
+    /// prefilter.
+    passing: Vec<u64>,
+    /// (exact squared distance, position) of the nearest of one point.
     near: Vec<(f64, u32)>,
 }
 
@@ -266,7 +274,9 @@ fn octree_blocks(code: &[u64], offset: usize, shift: u32, out: &mut Vec<(usize, 
 /// `r + |p - c| <= r + rho`, so its `query_len` nearest all lie within `r + 2 rho` of `c`
 /// (triangle inequality). One radius query at `c` thus gives a candidate set that holds the
 /// exact neighbours of every point in the leaf, and a brute-force selection among the
-/// candidates is exact. Two tree descents per leaf instead of one per point.
+/// candidates is exact. The query needs r before it is known: any upper bound `reach` will do
+/// (a query of radius `reach + 2 rho` holds every position within `r <= reach` of `c`, so
+/// `r` is then read off its answer and the candidates are cut down to `r + 2 rho`).
 fn block_means(
     tree: &ImmutableKdTree<f32, 3>,
     unique: &UniquePositions,
@@ -274,7 +284,7 @@ fn block_means(
     scratch: &mut Scratch,
     query_len: usize,
     k: usize,
-    out: &mut Vec<f64>,
+    out: &mut [f64],
 ) {
     let points = &unique.points;
     let block = &points[start..end];
@@ -296,46 +306,81 @@ fn block_means(
         .fold(0.0, f64::max)
         .sqrt();
     let query_len = NonZeroUsize::new(query_len).expect("query_len >= 1");
-    let found = tree
-        .query(&centre)
-        .nearest_n::<SquaredEuclidean<f32>>(query_len)
-        .with_scratch(&mut scratch.query)
-        .execute();
+    // First an upper bound on r. A leaf with query_len positions or more has its own: its
+    // query_len-th nearest position to c. Only smaller leaves ask the tree.
+    let reach2 = if block.len() >= query_len.get() {
+        let own = &mut scratch.own;
+        own.clear();
+        own.extend(block.iter().map(|p| squared_distance(&centre, p)));
+        *own.select_nth_unstable_by(query_len.get() - 1, f64::total_cmp)
+            .1
+    } else {
+        let found = tree
+            .query(&centre)
+            .nearest_n::<SquaredEuclidean<f32>>(query_len)
+            .with_scratch(&mut scratch.query)
+            .execute();
+        found.last().expect("non-empty tree").distance as f64
+    };
     // The tree works in f32: its distances are within a few 1e-7 (relative) of the exact
-    // ones, which the margins below (1e-5) cover.
-    let r = (found.last().expect("non-empty tree").distance as f64).sqrt();
+    // ones, which the margins below (1e-5) cover; a larger candidate set is still exact.
+    let margin = |radius: f64| radius * (1.0 + 1e-5) + 1e-9;
+    let radius = margin(reach2.sqrt() + 2.0 * rho);
+    let found = &mut scratch.found;
+    found.clear();
+    tree.query(&centre)
+        .within::<SquaredEuclidean<f32>>((radius * radius) as f32)
+        .unsorted()
+        .with_scratch(&mut scratch.query)
+        .visit(|c| found.push((c.distance.to_bits(), c.item)));
+    // Every position within reach of c is among them, so their query_len-th nearest to c
+    // is r itself (non-negative floats order like their bits).
+    let r = (f32::from_bits(found.select_nth_unstable(query_len.get() - 1).1 .0) as f64).sqrt();
     if rho > SPLIT_RATIO * r {
         // A leaf spread much wider than its neighbourhoods (sparse regions, outliers) would
         // have a candidate set far larger than needed: halve it.
         let mid = start + (end - start) / 2;
-        block_means(tree, unique, (start, mid), scratch, query_len.get(), k, out);
-        block_means(tree, unique, (mid, end), scratch, query_len.get(), k, out);
+        let (first, second) = out.split_at_mut(mid - start);
+        block_means(
+            tree,
+            unique,
+            (start, mid),
+            scratch,
+            query_len.get(),
+            k,
+            first,
+        );
+        block_means(
+            tree,
+            unique,
+            (mid, end),
+            scratch,
+            query_len.get(),
+            k,
+            second,
+        );
         return;
     }
-    // The margins cover rounding in the distances; a larger candidate set is still exact.
-    let radius = (r + 2.0 * rho) * (1.0 + 1e-5) + 1e-9;
-    let candidates = tree
-        .query(&centre)
-        .within::<SquaredEuclidean<f32>>((radius * radius) as f32)
-        .unsorted()
-        .with_scratch(&mut scratch.query)
-        .execute();
+    // The candidates: the positions within r + 2 rho of c.
+    let radius2 = (margin(r + 2.0 * rho).powi(2)) as f32;
     for axis in &mut scratch.cand {
         axis.clear();
     }
     scratch.cand_item.clear();
-    for c in &candidates {
-        let q = &points[c.item as usize];
-        for (axis, &v) in scratch.cand.iter_mut().zip(q) {
-            axis.push(v);
+    for &(d2, item) in found.iter() {
+        if f32::from_bits(d2) <= radius2 {
+            let q = &points[item as usize];
+            for (axis, &v) in scratch.cand.iter_mut().zip(q) {
+                axis.push(v);
+            }
+            scratch.cand_item.push(item);
         }
-        scratch.cand_item.push(c.item);
     }
     // The previous point of the leaf and the distance to its query_len-th nearest: p has
     // query_len positions within that distance + |p - previous| too. Consecutive points in
     // Morton order are close, so this bound is usually far tighter than r + |p - c|.
     let mut previous: Option<(&[f32; 3], f64)> = None;
-    for (offset, p) in block.iter().enumerate() {
+    for (offset, (p, mean)) in block.iter().zip(out).enumerate() {
         // p's query_len nearest are within r + |p - c| of p (see above): skip the rest.
         let mut bound = r + squared_distance(&centre, p).sqrt();
         if let Some((q, d)) = previous {
@@ -355,36 +400,37 @@ fn block_means(
                 dx * dx + dy * dy + dz * dz
             }));
         let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
-        // Indices of the candidates that pass, written without a branch (few pass).
+        // The candidates that pass, as (f32 squared distance bits, index) in one integer:
+        // non-negative floats order like their bits, so integer order is distance order.
+        // Written without a branch (few pass).
         let passing = &mut scratch.passing;
         passing.resize(scratch.coarse.len(), 0);
         let mut count = 0;
         for (j, &d2) in scratch.coarse.iter().enumerate() {
-            passing[count] = j as u32;
+            passing[count] = (u64::from(d2.to_bits()) << 32) | j as u64;
             count += (d2 <= coarse_bound2) as usize;
         }
-        scratch.near.clear();
-        for &j in &passing[..count] {
-            let j = j as usize;
-            let exact = squared_distance(p, &[cx[j], cy[j], cz[j]]);
-            if exact <= bound2 {
-                scratch.near.push((exact, scratch.cand_item[j]));
-            }
-        }
-        debug_assert!(scratch.near.len() >= query_len.get());
+        debug_assert!(count >= query_len.get());
+        let passing = &mut passing[..count];
+        // The query_len nearest in f32 first. f32 distances are within a few 1e-7 (relative)
+        // of the exact ones, so every exact query_len-nearest candidate has an f32 squared
+        // distance within 1e-5 of the f32 query_len-th: those (usually none) beyond the f32
+        // nearest get exact distances too.
+        let (nearest, &mut kth, beyond) = passing.select_nth_unstable(query_len.get() - 1);
+        let exact_bound2 = f32::from_bits((kth >> 32) as u32) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+        let exact_bound_key = (u64::from(exact_bound2.to_bits()) << 32) | u64::from(u32::MAX);
+        let beyond = beyond.iter().filter(|&&key| key <= exact_bound_key);
         let near = &mut scratch.near;
-        if near.len() > query_len.get() {
-            near.select_nth_unstable_by(query_len.get() - 1, |a, b| a.0.total_cmp(&b.0));
-            near.truncate(query_len.get());
+        near.clear();
+        for &key in nearest.iter().chain([&kth]).chain(beyond) {
+            let j = (key & u64::from(u32::MAX)) as usize;
+            let exact = squared_distance(p, &[cx[j], cy[j], cz[j]]);
+            near.push((exact, scratch.cand_item[j]));
         }
-        near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        // Ascending exact distances (non-negative: bit order is value order).
+        near.sort_unstable_by_key(|&(d2, _)| d2.to_bits());
         previous = Some((p, near[query_len.get() - 1].0.sqrt()));
-        out.push(mean_of_nearest(
-            near,
-            start + offset,
-            &unique.multiplicity,
-            k,
-        ));
+        *mean = mean_of_nearest(near, start + offset, &unique.multiplicity, k);
     }
 }
 
@@ -437,26 +483,30 @@ pub fn mean_neighbour_distances(
     let query_len = NonZeroUsize::new((k + 1).min(unique.points.len())).expect("non-empty");
     let mut blocks = Vec::with_capacity(unique.points.len() / (MAX_BLOCK / 4) + 1);
     octree_blocks(&unique.code, 0, 63, &mut blocks);
-    // Blocks are consecutive ranges in order, so the flattened results are per position.
-    let per_unique: Vec<f64> = blocks
-        .par_iter()
-        .map_init(
-            || Scratch {
-                query: tree.create_scratch::<SquaredEuclidean<f32>>(),
-                cand: [vec![], vec![], vec![]],
-                cand_item: vec![],
-                coarse: vec![],
-                passing: vec![],
-                near: vec![],
-            },
-            |scratch, &block| {
-                let mut out = Vec::with_capacity(block.1 - block.0);
-                block_means(&tree, &unique, block, scratch, query_len.get(), k, &mut out);
-                out
-            },
-        )
-        .flatten_iter()
-        .collect();
+    // Blocks are consecutive ranges in order: cut the output into one slice per block.
+    let mut per_unique = vec![0.0; unique.points.len()];
+    let mut block_out = Vec::with_capacity(blocks.len());
+    let mut rest = per_unique.as_mut_slice();
+    for &(start, end) in &blocks {
+        let (this, others) = rest.split_at_mut(end - start);
+        block_out.push(this);
+        rest = others;
+    }
+    blocks.par_iter().zip(block_out).for_each_init(
+        || Scratch {
+            query: tree.create_scratch::<SquaredEuclidean<f32>>(),
+            own: vec![],
+            found: vec![],
+            cand: [vec![], vec![], vec![]],
+            cand_item: vec![],
+            coarse: vec![],
+            passing: vec![],
+            near: vec![],
+        },
+        |scratch, (&block, out)| {
+            block_means(&tree, &unique, block, scratch, query_len.get(), k, out);
+        },
+    );
     let mean = unique
         .of_point
         .par_iter()
