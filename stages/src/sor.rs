@@ -35,13 +35,16 @@
 //! tree leaves and stay in cache.
 //!
 //! **Speed.** The Morton order is cut into the leaves of an implicit octree (at most 64
-//! positions each). One radius query at a leaf's centre gives a candidate set that holds the
-//! neighbours of every point of the leaf (see `block_means`); its radius comes from the leaf's
-//! own positions, or for a leaf of fewer than `k + 1` positions from one k-nearest query, so
-//! the tree is descended about once per 25 points instead of once per point. Each point then
-//! picks its neighbours among the candidates by brute force: f32 distances to all of them
-//! (vectorised), the `k + 1` nearest in f32, and exact f64 distances only for those and the
-//! few others that f32 rounding could reorder.
+//! positions each). The positions within `r + 2 rho` of a leaf's centre (`r` the distance
+//! from the centre to its k+1-th nearest position, `rho` the leaf's radius) are a candidate
+//! set that holds the neighbours of every point of the leaf (see `leaf_means`). The leaves of
+//! one octree cell of at most 512 positions share one radius query that holds all their
+//! candidate sets, each leaf picking its own out of the answer; a leaf whose neighbourhood is
+//! wider than its cell (sparse regions) makes its own query. So the tree is descended about
+//! once per 100 points instead of once per point. Each point then picks its neighbours among
+//! its leaf's candidates by brute force: f32 distances to all of them (vectorised), the
+//! k + 1 nearest in f32, and exact f64 distances only for those and the few others that f32
+//! rounding could reorder.
 
 use std::num::NonZeroUsize;
 
@@ -214,20 +217,43 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
 /// Most positions answered from one candidate set (an implicit octree leaf).
 const MAX_BLOCK: usize = 64;
 
+/// Most positions whose leaves share one radius query (an implicit octree cell). A tree query
+/// costs tens of thousands of instructions, so one query for the leaves of a cell, each leaf
+/// then picking its candidates out of the answer (vectorised f32 distances), costs less than
+/// one per leaf: on the peers' 1,000,000-point cloud, 512 gave 4,000 shared queries (and
+/// 5,400 for leaves in sparse regions) instead of 41,000, and 5% fewer instructions overall.
+const MAX_GROUP: usize = 512;
+
 /// A leaf is halved when its radius exceeds this many times the neighbourhood radius at its
 /// centre. A wider leaf has a larger candidate set, but every halving costs two more tree
 /// descents, which are dearer than a few more (vectorised) candidates: on the peers'
 /// 1,000,000-point cloud, 1 gave 400k descents and 4 gave 80k and 40% less time.
 const SPLIT_RATIO: f64 = 4.0;
 
+/// What every block of one run shares.
+struct Run<'a> {
+    tree: &'a ImmutableKdTree<f32, 3>,
+    unique: &'a UniquePositions,
+    /// Positions in a neighbourhood: the point itself and k others (fewer when the cloud
+    /// has fewer positions).
+    query_len: NonZeroUsize,
+    k: usize,
+}
+
 /// Reusable buffers of one worker.
 struct Scratch {
     query: kiddo::QueryScratch<kiddo::Eytzinger, f32, 3>,
-    /// Squared distances from the centre of the current block to its own positions.
+    /// The leaves of the current group and their shapes.
+    leaves: Vec<(usize, usize)>,
+    shapes: Vec<Shape>,
+    /// The group's radius query answer: coordinates (structure of arrays) and positions.
+    shared: [Vec<f32>; 3],
+    shared_item: Vec<u32>,
+    /// Squared distances from the centre of the current leaf to some positions.
     own: Vec<f64>,
-    /// (f32 squared distance bits, position) of the tree's answer to the radius query.
+    /// (f32 squared distance bits, position) of the positions near the current leaf.
     found: Vec<(u32, u32)>,
-    /// Candidate coordinates of the current block (structure of arrays) and positions.
+    /// Candidate coordinates of the current leaf (structure of arrays) and positions.
     cand: [Vec<f32>; 3],
     cand_item: Vec<u32>,
     /// f32 squared distances from one point to every candidate (a vectorisable prefilter).
@@ -239,6 +265,25 @@ struct Scratch {
     near: Vec<(f64, u32)>,
 }
 
+impl Scratch {
+    fn new(tree: &ImmutableKdTree<f32, 3>) -> Self {
+        Scratch {
+            query: tree.create_scratch::<SquaredEuclidean<f32>>(),
+            leaves: vec![],
+            shapes: vec![],
+            shared: [vec![], vec![], vec![]],
+            shared_item: vec![],
+            own: vec![],
+            found: vec![],
+            cand: [vec![], vec![], vec![]],
+            cand_item: vec![],
+            coarse: vec![],
+            passing: vec![],
+            near: vec![],
+        }
+    }
+}
+
 #[inline(always)]
 fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f64 {
     let dx = a[0] as f64 - b[0] as f64;
@@ -247,13 +292,28 @@ fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f64 {
     dx * dx + dy * dy + dz * dz
 }
 
-/// Splits the Morton-sorted positions into the leaves of the implicit octree: maximal runs
-/// that share a code prefix and hold at most `MAX_BLOCK` positions (cells are compact).
-fn octree_blocks(code: &[u64], offset: usize, shift: u32, out: &mut Vec<(usize, usize)>) {
-    if code.len() <= MAX_BLOCK || shift == 0 {
+/// f32 squared distances from `p` to the points `x, y, z` (vectorised), appended to `out`.
+fn coarse_distances(p: &[f32; 3], [x, y, z]: &[Vec<f32>; 3], out: &mut Vec<f32>) {
+    let (px, py, pz) = (p[0], p[1], p[2]);
+    out.extend(x.iter().zip(y).zip(z).map(|((x, y), z)| {
+        let (dx, dy, dz) = (px - x, py - y, pz - z);
+        dx * dx + dy * dy + dz * dz
+    }));
+}
+
+/// Splits the Morton-sorted positions into the cells of the implicit octree: maximal runs
+/// that share a code prefix and hold at most `max` positions (cells are compact).
+fn octree_blocks(
+    code: &[u64],
+    offset: usize,
+    shift: u32,
+    max: usize,
+    out: &mut Vec<(usize, usize)>,
+) {
+    if code.len() <= max || shift == 0 {
         // At shift 0 the run is one quantisation cell: any split of it is still a valid block.
-        for (i, part) in code.chunks(MAX_BLOCK).enumerate() {
-            let start = offset + i * MAX_BLOCK;
+        for (i, part) in code.chunks(max).enumerate() {
+            let start = offset + i * max;
             out.push((start, start + part.len()));
         }
         return;
@@ -263,31 +323,13 @@ fn octree_blocks(code: &[u64], offset: usize, shift: u32, out: &mut Vec<(usize, 
     while lo < code.len() {
         let child = code[lo] >> child_shift;
         let hi = lo + code[lo..].partition_point(|&c| c >> child_shift == child);
-        octree_blocks(&code[lo..hi], offset + lo, child_shift, out);
+        octree_blocks(&code[lo..hi], offset + lo, child_shift, max, out);
         lo = hi;
     }
 }
 
-/// Mean neighbour distance of the positions `start..end` (one octree leaf). With `c` the
-/// centre of the leaf, `rho` its radius and `r` the distance from `c` to its `query_len`-th
-/// nearest position, every point `p` of the leaf has `query_len` positions within
-/// `r + |p - c| <= r + rho`, so its `query_len` nearest all lie within `r + 2 rho` of `c`
-/// (triangle inequality). One radius query at `c` thus gives a candidate set that holds the
-/// exact neighbours of every point in the leaf, and a brute-force selection among the
-/// candidates is exact. The query needs r before it is known: any upper bound `reach` will do
-/// (a query of radius `reach + 2 rho` holds every position within `r <= reach` of `c`, so
-/// `r` is then read off its answer and the candidates are cut down to `r + 2 rho`).
-fn block_means(
-    tree: &ImmutableKdTree<f32, 3>,
-    unique: &UniquePositions,
-    (start, end): (usize, usize),
-    scratch: &mut Scratch,
-    query_len: usize,
-    k: usize,
-    out: &mut [f64],
-) {
-    let points = &unique.points;
-    let block = &points[start..end];
+/// The centre of a block's bounding box and the block's radius about it.
+fn centre_and_radius(block: &[[f32; 3]]) -> ([f32; 3], f64) {
     let (mut lo, mut hi) = (block[0], block[0]);
     for p in block {
         for a in 0..3 {
@@ -305,60 +347,184 @@ fn block_means(
         .map(|p| squared_distance(&centre, p))
         .fold(0.0, f64::max)
         .sqrt();
-    let query_len = NonZeroUsize::new(query_len).expect("query_len >= 1");
-    // First an upper bound on r. A leaf with query_len positions or more has its own: its
-    // query_len-th nearest position to c. Only smaller leaves ask the tree.
-    let reach2 = if block.len() >= query_len.get() {
-        let own = &mut scratch.own;
+    (centre, rho)
+}
+
+/// A leaf's centre `c`, radius `rho` and an upper bound `reach` on `r`, the distance from `c`
+/// to its `query_len`-th nearest position (see `leaf_means`).
+#[derive(Clone, Copy)]
+struct Shape {
+    centre: [f32; 3],
+    rho: f64,
+    reach: f64,
+}
+
+/// The `query_len`-th smallest of `values` (squared distances, none NaN).
+fn kth_smallest(values: &mut [f64], query_len: NonZeroUsize) -> f64 {
+    *values
+        .select_nth_unstable_by(query_len.get() - 1, f64::total_cmp)
+        .1
+}
+
+/// The shape of the leaf `block`. `reach` is the distance from `c` to its `query_len`-th
+/// nearest among the leaf's own positions, or among `around` (positions about the leaf) when
+/// the leaf has too few, or else the tree's.
+fn leaf_shape(run: &Run, block: &[[f32; 3]], around: &[[f32; 3]], scratch: &mut Scratch) -> Shape {
+    let (centre, rho) = centre_and_radius(block);
+    let own = &mut scratch.own;
+    let reach2 = if block.len() >= run.query_len.get() || around.len() >= run.query_len.get() {
+        let from = if block.len() >= run.query_len.get() {
+            block
+        } else {
+            around
+        };
         own.clear();
-        own.extend(block.iter().map(|p| squared_distance(&centre, p)));
-        *own.select_nth_unstable_by(query_len.get() - 1, f64::total_cmp)
-            .1
+        own.extend(from.iter().map(|p| squared_distance(&centre, p)));
+        kth_smallest(own, run.query_len)
     } else {
-        let found = tree
+        let found = run
+            .tree
             .query(&centre)
-            .nearest_n::<SquaredEuclidean<f32>>(query_len)
+            .nearest_n::<SquaredEuclidean<f32>>(run.query_len)
             .with_scratch(&mut scratch.query)
             .execute();
         found.last().expect("non-empty tree").distance as f64
     };
-    // The tree works in f32: its distances are within a few 1e-7 (relative) of the exact
-    // ones, which the margins below (1e-5) cover; a larger candidate set is still exact.
-    let margin = |radius: f64| radius * (1.0 + 1e-5) + 1e-9;
-    let radius = margin(reach2.sqrt() + 2.0 * rho);
+    Shape {
+        centre,
+        rho,
+        reach: reach2.sqrt(),
+    }
+}
+
+/// The tree works in f32: its distances, and the f32 distances below, are within a few 1e-7
+/// (relative) of the exact ones, which this margin covers; a larger candidate set is still
+/// exact.
+fn margin(radius: f64) -> f64 {
+    radius * (1.0 + 1e-5) + 1e-9
+}
+
+/// Mean neighbour distances of the positions `start..end` (an octree cell of at most
+/// `MAX_GROUP`): its leaves share one radius query where that holds their candidates, and
+/// ask the tree themselves where not (a leaf whose neighbourhood is wider than the cell).
+fn group_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, out: &mut [f64]) {
+    let points = &run.unique.points;
+    let group = &points[start..end];
+    let mut leaves = std::mem::take(&mut scratch.leaves);
+    let mut shapes = std::mem::take(&mut scratch.shapes);
+    leaves.clear();
+    octree_blocks(
+        &run.unique.code[start..end],
+        start,
+        63,
+        MAX_BLOCK,
+        &mut leaves,
+    );
+    shapes.clear();
+    for &(s, e) in &leaves {
+        let shape = leaf_shape(run, &points[s..e], group, scratch);
+        shapes.push(shape);
+    }
+    // The group's query at its centre g must hold, for each leaf it serves, every position
+    // within reach + 2 rho of the leaf's centre c: radius |c - g| + reach + 2 rho.
+    let (centre, group_rho) = centre_and_radius(group);
+    let shares = |shape: &Shape| shape.reach + 2.0 * shape.rho <= group_rho;
+    let radius = shapes
+        .iter()
+        .filter(|shape| shares(shape))
+        .map(|shape| {
+            squared_distance(&centre, &shape.centre).sqrt() + shape.reach + 2.0 * shape.rho
+        })
+        .fold(0.0, f64::max);
+    let [x, y, z] = &mut scratch.shared;
+    for axis in [&mut *x, &mut *y, &mut *z] {
+        axis.clear();
+    }
+    let item = &mut scratch.shared_item;
+    item.clear();
+    if shapes.iter().any(shares) {
+        let radius = margin(radius);
+        run.tree
+            .query(&centre)
+            .within::<SquaredEuclidean<f32>>((radius * radius) as f32)
+            .unsorted()
+            .with_scratch(&mut scratch.query)
+            .visit(|c| {
+                let p = &points[c.item as usize];
+                x.push(p[0]);
+                y.push(p[1]);
+                z.push(p[2]);
+                item.push(c.item);
+            });
+    }
+    for (&(s, e), shape) in leaves.iter().zip(&shapes) {
+        let out = &mut out[s - start..e - start];
+        if !shares(shape) {
+            block_means(run, (s, e), scratch, out);
+            continue;
+        }
+        // The positions of the group's answer within reach + 2 rho of the leaf's centre.
+        let radius2 = margin(shape.reach + 2.0 * shape.rho).powi(2) as f32;
+        scratch.coarse.clear();
+        coarse_distances(&shape.centre, &scratch.shared, &mut scratch.coarse);
+        scratch.found.clear();
+        for (&d2, &item) in scratch.coarse.iter().zip(&scratch.shared_item) {
+            if d2 <= radius2 {
+                scratch.found.push((d2.to_bits(), item));
+            }
+        }
+        leaf_means(run, (s, e), shape, scratch, out);
+    }
+    scratch.leaves = leaves;
+    scratch.shapes = shapes;
+}
+
+/// Mean neighbour distances of the positions `start..end` (a leaf) with its own tree query.
+fn block_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, out: &mut [f64]) {
+    let block = &run.unique.points[start..end];
+    let shape = leaf_shape(run, block, &[], scratch);
+    let radius = margin(shape.reach + 2.0 * shape.rho);
     let found = &mut scratch.found;
     found.clear();
-    tree.query(&centre)
+    run.tree
+        .query(&shape.centre)
         .within::<SquaredEuclidean<f32>>((radius * radius) as f32)
         .unsorted()
         .with_scratch(&mut scratch.query)
         .visit(|c| found.push((c.distance.to_bits(), c.item)));
-    // Every position within reach of c is among them, so their query_len-th nearest to c
-    // is r itself (non-negative floats order like their bits).
+    leaf_means(run, (start, end), &shape, scratch, out);
+}
+
+/// Mean neighbour distances of the positions `start..end` (one octree leaf), given in
+/// `scratch.found` every position within `reach + 2 rho` of the leaf's centre with its f32
+/// squared distance to it. With `c` the centre of the leaf, `rho` its radius and `r` the
+/// distance from `c` to its `query_len`-th nearest position, every point `p` of the leaf has
+/// `query_len` positions within `r + |p - c| <= r + rho`, so its `query_len` nearest all lie
+/// within `r + 2 rho` of `c` (triangle inequality). Since `r <= reach`, the positions found
+/// hold all those within `r` of `c`, so `r` is read off them, and those within `r + 2 rho`
+/// are a candidate set that holds the exact neighbours of every point in the leaf: a
+/// brute-force selection among the candidates is exact.
+fn leaf_means(
+    run: &Run,
+    (start, end): (usize, usize),
+    shape: &Shape,
+    scratch: &mut Scratch,
+    out: &mut [f64],
+) {
+    let query_len = run.query_len;
+    let points = &run.unique.points;
+    let block = &points[start..end];
+    let Shape { centre, rho, .. } = *shape;
+    // Non-negative floats order like their bits.
+    let found = &mut scratch.found;
     let r = (f32::from_bits(found.select_nth_unstable(query_len.get() - 1).1 .0) as f64).sqrt();
     if rho > SPLIT_RATIO * r {
         // A leaf spread much wider than its neighbourhoods (sparse regions, outliers) would
         // have a candidate set far larger than needed: halve it.
         let mid = start + (end - start) / 2;
         let (first, second) = out.split_at_mut(mid - start);
-        block_means(
-            tree,
-            unique,
-            (start, mid),
-            scratch,
-            query_len.get(),
-            k,
-            first,
-        );
-        block_means(
-            tree,
-            unique,
-            (mid, end),
-            scratch,
-            query_len.get(),
-            k,
-            second,
-        );
+        block_means(run, (start, mid), scratch, first);
+        block_means(run, (mid, end), scratch, second);
         return;
     }
     // The candidates: the positions within r + 2 rho of c.
@@ -391,14 +557,8 @@ fn block_means(
         // f32 distances first (vectorised); their relative error is far below the margin
         // of the f32 bound, and the candidates that pass get the exact f64 distance.
         let [cx, cy, cz] = &scratch.cand;
-        let (px, py, pz) = (p[0], p[1], p[2]);
         scratch.coarse.clear();
-        scratch
-            .coarse
-            .extend(cx.iter().zip(cy).zip(cz).map(|((x, y), z)| {
-                let (dx, dy, dz) = (px - x, py - y, pz - z);
-                dx * dx + dy * dy + dz * dz
-            }));
+        coarse_distances(p, &scratch.cand, &mut scratch.coarse);
         let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
         // The candidates that pass, as (f32 squared distance bits, index) in one integer:
         // non-negative floats order like their bits, so integer order is distance order.
@@ -430,7 +590,7 @@ fn block_means(
         // Ascending exact distances (non-negative: bit order is value order).
         near.sort_unstable_by_key(|&(d2, _)| d2.to_bits());
         previous = Some((p, near[query_len.get() - 1].0.sqrt()));
-        *mean = mean_of_nearest(near, start + offset, &unique.multiplicity, k);
+        *mean = mean_of_nearest(near, start + offset, &run.unique.multiplicity, run.k);
     }
 }
 
@@ -481,31 +641,26 @@ pub fn mean_neighbour_distances(
         .map_err(|e| StageError::failed(format!("cannot build the kd-tree: {e}")))?;
     // Self + k others always hold at least k neighbours, whatever the multiplicities.
     let query_len = NonZeroUsize::new((k + 1).min(unique.points.len())).expect("non-empty");
-    let mut blocks = Vec::with_capacity(unique.points.len() / (MAX_BLOCK / 4) + 1);
-    octree_blocks(&unique.code, 0, 63, &mut blocks);
-    // Blocks are consecutive ranges in order: cut the output into one slice per block.
+    let run = Run {
+        tree: &tree,
+        unique: &unique,
+        query_len,
+        k,
+    };
+    let mut groups = Vec::with_capacity(unique.points.len() / (MAX_GROUP / 4) + 1);
+    octree_blocks(&unique.code, 0, 63, MAX_GROUP, &mut groups);
+    // Groups are consecutive ranges in order: cut the output into one slice per group.
     let mut per_unique = vec![0.0; unique.points.len()];
-    let mut block_out = Vec::with_capacity(blocks.len());
+    let mut group_out = Vec::with_capacity(groups.len());
     let mut rest = per_unique.as_mut_slice();
-    for &(start, end) in &blocks {
+    for &(start, end) in &groups {
         let (this, others) = rest.split_at_mut(end - start);
-        block_out.push(this);
+        group_out.push(this);
         rest = others;
     }
-    blocks.par_iter().zip(block_out).for_each_init(
-        || Scratch {
-            query: tree.create_scratch::<SquaredEuclidean<f32>>(),
-            own: vec![],
-            found: vec![],
-            cand: [vec![], vec![], vec![]],
-            cand_item: vec![],
-            coarse: vec![],
-            passing: vec![],
-            near: vec![],
-        },
-        |scratch, (&block, out)| {
-            block_means(&tree, &unique, block, scratch, query_len.get(), k, out);
-        },
+    groups.par_iter().zip(group_out).for_each_init(
+        || Scratch::new(&tree),
+        |scratch, (&group, out)| group_means(&run, group, scratch, out),
     );
     let mean = unique
         .of_point
