@@ -572,17 +572,18 @@ fn leaf_means(
         }
         debug_assert!(count >= query_len.get());
         let passing = &mut passing[..count];
-        // The query_len nearest in f32 first. f32 distances are within a few 1e-7 (relative)
-        // of the exact ones, so every exact query_len-nearest candidate has an f32 squared
-        // distance within 1e-5 of the f32 query_len-th: those (usually none) beyond the f32
-        // nearest get exact distances too.
-        let (nearest, &mut kth, beyond) = passing.select_nth_unstable(query_len.get() - 1);
+        // Ascending f32 distances (a short integer sort).
+        passing.sort_unstable();
+        // f32 distances are within a few 1e-7 (relative) of the exact ones, so every exact
+        // query_len-nearest candidate has an f32 squared distance within 1e-5 of the f32
+        // query_len-th: those (usually none) after the f32 nearest get exact distances too.
+        let kth = passing[query_len.get() - 1];
         let exact_bound2 = f32::from_bits((kth >> 32) as u32) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
         let exact_bound_key = (u64::from(exact_bound2.to_bits()) << 32) | u64::from(u32::MAX);
-        let beyond = beyond.iter().filter(|&&key| key <= exact_bound_key);
+        let chosen = passing.partition_point(|&key| key <= exact_bound_key);
         let near = &mut scratch.near;
         near.clear();
-        for &key in nearest.iter().chain([&kth]).chain(beyond) {
+        for &key in &passing[..chosen] {
             let j = (key & u64::from(u32::MAX)) as usize;
             let exact = squared_distance(p, &[cx[j], cy[j], cz[j]]);
             near.push((exact, scratch.cand_item[j]));
