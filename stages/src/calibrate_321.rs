@@ -29,8 +29,13 @@
 //! Precision: W's x axis is the line ground-board 2, so its yaw is only as good as board 2's
 //! normal, sigma_perp / (sqrt(N) w / sqrt(12)) for N beams on a board of width w. The reported
 //! sigma is that bound (the fit is maximum likelihood for range noise); a target far from the
-//! scanner gets few beams and a yaw sigma of a few 0.01 deg. The calibration sweep itself must be deskewed WITHOUT a range
-//! offset correction, or b is estimated on top of the old one.
+//! scanner gets few beams and a yaw sigma of a few 0.01 deg, which no estimator can beat. So
+//! the stage checks its own sigma against `max_axis_sigma_deg` and `max_origin_sigma_mm` and
+//! says which plane is to blame and what narrows it (a wider board, a nearer one, a slower
+//! sweep), as a warning or, with `weak_target: fail`, an error.
+//!
+//! The calibration sweep itself must be deskewed WITHOUT a range offset correction, or b is
+//! estimated on top of the old one.
 //!
 //! Alternatively the options give the plane equations or the point pairs directly, which
 //! reproduces the paper's section 4.1 (`pipelines/paper-table2.yaml`).
@@ -150,6 +155,19 @@ pub struct Calibrate321Config {
     /// both frames like the paper's Table 2.
     #[serde(default = "default_special")]
     pub special_points_m: [f64; 3],
+    /// Largest acceptable 1-sigma of any of W's axes (deg). 0.01 deg moves a point 10 m away
+    /// by 1.7 mm, the scale of a bed corner. A target too small, too far or swept too fast
+    /// exceeds it: see `weak_target`.
+    #[serde(default = "default_max_axis_sigma")]
+    pub max_axis_sigma_deg: f64,
+    /// Largest acceptable 1-sigma of the origin o2 (mm, total over the three axes).
+    #[serde(default = "default_max_origin_sigma")]
+    pub max_origin_sigma_mm: f64,
+    /// When the calibration's own sigma exceeds `max_axis_sigma_deg` or
+    /// `max_origin_sigma_mm`: `warn` (write the file; the warning, which names the plane
+    /// responsible, goes to the log and to the file's `diagnostics.warnings`) or `fail`.
+    #[serde(default)]
+    pub weak_target: WeakTarget,
     /// Plane equations given directly instead of an input cloud (no range offset, no sigma).
     #[serde(default)]
     pub planes: Option<GivenPlanes>,
@@ -159,6 +177,23 @@ pub struct Calibrate321Config {
     pub point_pairs: Option<Vec<PointPair>>,
 }
 
+/// What a calibration does when its own uncertainty is above the limits.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum WeakTarget {
+    /// Write the calibration and warn.
+    #[default]
+    Warn,
+    /// Fail the stage (nothing is written).
+    Fail,
+}
+
+fn default_max_axis_sigma() -> f64 {
+    0.01
+}
+fn default_max_origin_sigma() -> f64 {
+    1.0
+}
 fn default_ground_hint() -> [f64; 3] {
     [0.0, 0.0, 1.0]
 }
@@ -258,6 +293,8 @@ impl Stage for Calibrate321 {
             ("trim_sigma", config.trim_sigma, 1.0, 100.0),
             ("dominance", config.dominance, 1.0, 1e9),
             ("max_incidence_deg", config.max_incidence_deg, 0.0, 89.0),
+            ("max_axis_sigma_deg", config.max_axis_sigma_deg, 0.0, 90.0),
+            ("max_origin_sigma_mm", config.max_origin_sigma_mm, 0.0, 1e6),
         ];
         for (name, v, lo, hi) in checks {
             if !(v > lo && v <= hi) {
@@ -602,7 +639,20 @@ impl Calibrate321 {
             .map_err(|e| StageError::failed(e.to_string()))?;
 
         let cov = fit.covariance.as_ref();
-        let sigma = cov.map(|c| frame_sigma(&fit.fitted, c));
+        let sigma = cov.and_then(|c| frame_sigma(&fit.fitted, c));
+        let warnings = match &sigma {
+            Some(s) => s.weak_target_warnings(cfg, &fit.stats),
+            None => vec![],
+        };
+        if cfg.weak_target == WeakTarget::Fail && !warnings.is_empty() {
+            return Err(StageError::failed(format!(
+                "weak_target is `fail`: {}",
+                warnings.join("; ")
+            )));
+        }
+        for w in &warnings {
+            tracing::warn!("calibrate_321: {w}");
+        }
         // The covariance holds the 9 plane parameters, then the offset, then the slope.
         let global_sigma = |index: usize, estimated: bool| match cov {
             Some(c) if estimated => c[(index, index)].max(0.0).sqrt(),
@@ -650,9 +700,10 @@ impl Calibrate321 {
             "convention": "measured range = true range + offset + slope (beam angle - 90 deg); deskew subtracts it",
         });
         diagnostics["sigma"] = match sigma {
-            Some(s) => s,
+            Some(s) => s.to_json(),
             None => json!({ "method": "unavailable: singular normal matrix" }),
         };
+        diagnostics["warnings"] = json!(warnings);
         let mut cal = Calibration::from_world_from_rotation(frame.world_from_rotation());
         cal.rotation_from_world = to_rows(&frame.rotation_from_world());
         cal.range_offset_m = fit.bias.offset_m;
@@ -886,18 +937,25 @@ impl JointFit {
     }
 }
 
-/// 1-sigma of the origin (mm, along W's axes) and of each axis' direction (deg), by linear
-/// propagation of the plane parameters' covariance through the frame construction
-/// (central differences).
-fn frame_sigma(fitted: &[PlaneAt], cov: &DMatrix<f64>) -> Value {
+/// The calibration's own uncertainty: linear propagation of the plane parameters'
+/// covariance through the frame construction (central differences).
+struct FrameSigma {
+    /// Covariance of the origin along W's axes, m².
+    origin_w: Matrix3<f64>,
+    /// 1-sigma of the direction of W's x, y and z axes, deg.
+    axes_deg: [f64; 3],
+    /// Each plane's share of the variance of [x axis, y axis, z axis, origin], from its own
+    /// block of the covariance (cross terms left out, so a column sums to about 1).
+    share: [[f64; 4]; 3],
+}
+
+fn frame_sigma(fitted: &[PlaneAt], cov: &DMatrix<f64>) -> Option<FrameSigma> {
     let base = Frame321::build(
         &[fitted[0].plane, fitted[1].plane, fitted[2].plane],
         &Vector3::zeros(),
         0.0,
-    );
-    let Ok(base) = base else {
-        return json!({ "method": "unavailable" });
-    };
+    )
+    .ok()?;
     let outputs =
         |frame: &Frame321| -> [Vector3<f64>; 4] { [frame.origin, frame.x, frame.y, frame.z] };
     const STEP: f64 = 1e-7;
@@ -915,9 +973,7 @@ fn frame_sigma(fitted: &[PlaneAt], cov: &DMatrix<f64>) -> Value {
                 .ok()
                 .map(|f| outputs(&f))
         };
-        let (Some(plus), Some(minus)) = (evaluate(1.0), evaluate(-1.0)) else {
-            return json!({ "method": "unavailable" });
-        };
+        let (plus, minus) = (evaluate(1.0)?, evaluate(-1.0)?);
         for block in 0..4 {
             let d = (plus[block] - minus[block]) / (2.0 * STEP);
             for c in 0..3 {
@@ -926,21 +982,91 @@ fn frame_sigma(fitted: &[PlaneAt], cov: &DMatrix<f64>) -> Value {
         }
     }
     let plane_cov = cov.view((0, 0), (9, 9)).into_owned();
-    let out = &jac * plane_cov * jac.transpose();
-    let block = |b: usize| Matrix3::from_fn(|i, j| out[(3 * b + i, 3 * b + j)]);
+    // Covariance of output block b (origin, x, y, z) from the parameters `cols` alone.
+    let covariance = |b: usize, cols: std::ops::Range<usize>| -> Matrix3<f64> {
+        let j = jac.view((3 * b, cols.start), (3, cols.len()));
+        let c = plane_cov.view((cols.start, cols.start), (cols.len(), cols.len()));
+        let out = j * c * j.transpose();
+        Matrix3::from_fn(|r, col| out[(r, col)])
+    };
+    let variance = |b: usize, cols| covariance(b, cols).trace().max(0.0);
+    let mut share = [[0.0; 4]; 3];
+    for (column, b) in [1, 2, 3, 0].into_iter().enumerate() {
+        let total = variance(b, 0..9);
+        for (k, row) in share.iter_mut().enumerate() {
+            row[column] = if total > 0.0 {
+                variance(b, 3 * k..3 * k + 3) / total
+            } else {
+                0.0
+            };
+        }
+    }
+    let origin_r = covariance(0, 0..9);
     let rot_wr = base.rotation().transpose();
-    let origin_w = rot_wr * block(0) * rot_wr.transpose();
-    let axis_deg = |b: usize| block(b).trace().max(0.0).sqrt().to_degrees();
-    json!({
-        "method": "sandwich covariance of the joint fit (every point's residual), propagated linearly through the frame construction",
-        "origin_mm": [
-            round(origin_w[(0, 0)].max(0.0).sqrt() * 1e3, 4),
-            round(origin_w[(1, 1)].max(0.0).sqrt() * 1e3, 4),
-            round(origin_w[(2, 2)].max(0.0).sqrt() * 1e3, 4),
-        ],
-        "origin_total_mm": round(origin_w.trace().max(0.0).sqrt() * 1e3, 4),
-        "axes_deg": { "x": round(axis_deg(1), 5), "y": round(axis_deg(2), 5), "z": round(axis_deg(3), 5) },
+    Some(FrameSigma {
+        origin_w: rot_wr * origin_r * rot_wr.transpose(),
+        axes_deg: [1, 2, 3].map(|b| variance(b, 0..9).sqrt().to_degrees()),
+        share,
     })
+}
+
+impl FrameSigma {
+    fn origin_total_mm(&self) -> f64 {
+        self.origin_w.trace().max(0.0).sqrt() * 1e3
+    }
+
+    fn to_json(&self) -> Value {
+        let axis = |i: usize| self.origin_w[(i, i)].max(0.0).sqrt() * 1e3;
+        let [x, y, z] = self.axes_deg;
+        json!({
+            "method": "sandwich covariance of the joint fit (every point's residual), propagated linearly through the frame construction",
+            "origin_mm": [round(axis(0), 4), round(axis(1), 4), round(axis(2), 4)],
+            "origin_total_mm": round(self.origin_total_mm(), 4),
+            "axes_deg": { "x": round(x, 5), "y": round(y, 5), "z": round(z, 5) },
+        })
+    }
+
+    /// One message per limit exceeded, naming the plane that contributes most and what helps.
+    fn weak_target_warnings(
+        &self,
+        cfg: &Calibrate321Config,
+        stats: &[(usize, f64, f64)],
+    ) -> Vec<String> {
+        let culprit = |column: usize| {
+            let k = (0..3)
+                .max_by(|&a, &b| self.share[a][column].total_cmp(&self.share[b][column]))
+                .expect("three planes");
+            format!(
+                "{:.0}% of it comes from {}, {} points: a wider plane, one nearer the scanner or a slower calibration sweep (more points on it) narrows it, as 1 / (width sqrt(points))",
+                100.0 * self.share[k][column],
+                ROLE_NAMES[k],
+                stats[k].0
+            )
+        };
+        let mut warnings = vec![];
+        let (worst, deg) = (0..3)
+            .map(|i| (i, self.axes_deg[i]))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("three axes");
+        if deg > cfg.max_axis_sigma_deg {
+            warnings.push(format!(
+                "W's {} axis has a 1-sigma of {deg:.4} deg ({:.1} mm at 10 m), above max_axis_sigma_deg {}; {}",
+                ["x", "y", "z"][worst],
+                deg.to_radians() * 1e4,
+                cfg.max_axis_sigma_deg,
+                culprit(worst)
+            ));
+        }
+        let origin = self.origin_total_mm();
+        if origin > cfg.max_origin_sigma_mm {
+            warnings.push(format!(
+                "the origin o2 has a 1-sigma of {origin:.2} mm, above max_origin_sigma_mm {}; {}",
+                cfg.max_origin_sigma_mm,
+                culprit(3)
+            ));
+        }
+        warnings
+    }
 }
 
 fn special_points_json(t_rw: &Matrix4<f64>, points: &[(&str, Vector3<f64>)]) -> Value {

@@ -236,6 +236,44 @@ fn a_missing_board_is_named() {
 }
 
 #[test]
+fn a_weak_target_is_named_and_can_fail_the_calibration() {
+    let truth = generate(&Sweep::new(7, MODE_05_50HZ, 0.0));
+    let cal = run_cloud(&stage(json!({})), truth.cloud.clone()).unwrap();
+    let sigma = &cal.diagnostics["sigma"];
+    let axis_deg = ["x", "y", "z"]
+        .map(|a| sigma["axes_deg"][a].as_f64().unwrap())
+        .into_iter()
+        .fold(0.0, f64::max);
+    let origin_mm = sigma["origin_total_mm"].as_f64().unwrap();
+    let warnings = |options: Value| -> Vec<String> {
+        let cal = run_cloud(&stage(options), truth.cloud.clone()).unwrap();
+        serde_json::from_value(cal.diagnostics["warnings"].clone()).unwrap()
+    };
+    let loose =
+        json!({ "max_axis_sigma_deg": 2.0 * axis_deg, "max_origin_sigma_mm": 2.0 * origin_mm });
+    assert!(warnings(loose).is_empty());
+    let tight =
+        json!({ "max_axis_sigma_deg": 0.5 * axis_deg, "max_origin_sigma_mm": 0.5 * origin_mm });
+    let w = warnings(tight.clone());
+    assert_eq!(w.len(), 2, "{w:?}");
+    // W's yaw rests on board 2 alone, so the worst axis is blamed on it.
+    assert!(
+        w[0].contains("max_axis_sigma_deg") && w[0].contains("from plane 2 (board over x)"),
+        "{w:?}"
+    );
+    assert!(w[1].contains("max_origin_sigma_mm"), "{w:?}");
+    let mut failing = tight;
+    failing["weak_target"] = json!("fail");
+    let e = run_cloud(&stage(failing), truth.cloud.clone())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("weak_target is `fail`") && e.contains("max_axis_sigma_deg"),
+        "{e}"
+    );
+}
+
+#[test]
 fn near_parallel_boards_are_refused() {
     let mut sweep = Sweep::new(6, MODE_05_50HZ, 0.0);
     sweep.without_board_y = true;
