@@ -58,6 +58,8 @@ pub struct CalibrationRun {
     pub origin_sigma_mm: f64,
     /// The reported 1-sigma of the range offset, millimetres.
     pub offset_sigma_mm: f64,
+    /// The calibration's weak-target warnings (`diagnostics.warnings`).
+    pub warnings: Vec<String>,
 }
 
 /// Worst errors and the largest error-to-sigma ratios over the runs that succeeded.
@@ -145,6 +147,14 @@ fn run_one(
             .sqrt(),
         origin_sigma_mm: sigma["origin_total_mm"].as_f64().unwrap_or(f64::NAN),
         offset_sigma_mm: cal.range_offset_sigma_m * 1e3,
+        warnings: cal.diagnostics["warnings"]
+            .as_array()
+            .map(|w| {
+                w.iter()
+                    .filter_map(|s| s.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default(),
     })
 }
 
@@ -191,6 +201,7 @@ pub fn evaluate_calibration(
                         rotation_sigma_deg: f64::NAN,
                         origin_sigma_mm: f64::NAN,
                         offset_sigma_mm: f64::NAN,
+                        warnings: vec![],
                     }
                 }));
             }
@@ -265,6 +276,9 @@ pub fn calibration_table(e: &CalibrationEvaluation) -> String {
             r.offset_sigma_mm,
             r.offset_err_mm / r.offset_sigma_mm,
         ));
+        for w in &r.warnings {
+            s.push_str(&format!("    warning: {w}\n"));
+        }
     }
     let m = &e.summary;
     s.push_str(&format!(

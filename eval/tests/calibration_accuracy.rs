@@ -54,9 +54,9 @@ fn assert_honest(e: &CalibrationEvaluation) {
 }
 
 /// One bay sweep with a 20 mm range bias and the bay scanner's 0.05 mm/deg slope, in the
-/// default suite: the bay's target is 9 m from the scanner, so the frame is only as good as
-/// its reported sigma (~0.025 deg, ~1 mm; README "Accuracy"), but offset and slope are
-/// recovered.
+/// default suite: offset and slope are recovered, and the frame is as precise as the bay's
+/// target allows (a 4 m board 9 m away, swept at 4 deg/s: ~0.005 deg, ~0.5 mm) with no
+/// weak-target warning.
 #[test]
 fn bay_sweep_through_the_calibration_pipeline() {
     let e = run(
@@ -73,10 +73,15 @@ fn bay_sweep_through_the_calibration_pipeline() {
     // The geometry's precision, as the fit reports it (a change here means a change in what
     // the estimator uses).
     assert!(
-        r.rotation_sigma_deg > 0.01 && r.rotation_sigma_deg < 0.04,
+        r.rotation_sigma_deg > 0.002 && r.rotation_sigma_deg < 0.01,
         "{r:?}"
     );
-    assert!(r.origin_sigma_mm > 0.5 && r.origin_sigma_mm < 2.0, "{r:?}");
+    assert!(r.origin_sigma_mm > 0.2 && r.origin_sigma_mm < 1.0, "{r:?}");
+    assert!(
+        r.rotation_err_deg <= 0.02 && r.origin_err_mm <= 2.0,
+        "{r:?}"
+    );
+    assert!(r.warnings.is_empty(), "{r:?}");
 }
 
 /// 5 seeds x both scanner modes x range bias 0 / 20 mm.

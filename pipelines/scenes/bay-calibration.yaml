@@ -1,6 +1,12 @@
 # Loading bay, calibration: a gantry holds the platform 6 m above the ground; the three-plane
 # target stands at the front-right corner of the parking area (W's origin). Trucks park
 # with the cab toward -y, their right side near x = 0.6 m.
+#
+# The target is sized for the calibration's own 1-sigma (calibrate_321's weak-target check):
+# W's yaw rests on board 2 alone, and its sigma falls as 1 / (width sqrt(beams)). 9 m from the
+# scanner, a 2 m board swept at 12 deg/s gets ~1,500 beams and a yaw sigma of 0.025 deg
+# (4 mm at a bed corner 10 m away); the 4 m board swept at 4 deg/s (45 s, a one-off) gets
+# 0.005 deg.
 name: bay-calibration
 description: Loading bay, three-plane calibration target at W's origin.
 seed: 101
@@ -11,7 +17,7 @@ sensor:
   first_stamp_us: 4290000000  # the u32 stamp wraps during the sweep
   scan_period_us: 40020       # this unit runs slightly slow, as real scanners do
 platform:
-  rate_deg_s: 12.0
+  rate_deg_s: 4.0             # a slow sweep: calibration is done once
   start_angle_deg: -90.0
   end_angle_deg: 90.0
   ripple: { amplitude_deg_s: 0.15, period_s: 2.5 }
@@ -34,5 +40,5 @@ range:
 objects:
   - type: ground
   - type: calibration_target
-    x_board: { start_m: 0.4, width_m: 2.0, height_m: 2.0, bottom_m: 0.4, thickness_m: 0.02, tilt_deg: 1.2 }
+    x_board: { start_m: 0.4, width_m: 4.0, height_m: 2.0, bottom_m: 0.4, thickness_m: 0.02, tilt_deg: 1.2 }
     y_board: { start_m: 0.4, width_m: 2.0, height_m: 2.0, bottom_m: 0.4, thickness_m: 0.02, tilt_deg: 0.8, yaw_deg: -0.6 }
