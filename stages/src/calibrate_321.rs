@@ -43,6 +43,7 @@
 mod frame;
 mod joint;
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -148,6 +149,14 @@ pub struct Calibrate321Config {
     /// left out of the fit: their footprint is long and their range leverages the plane.
     #[serde(default = "default_max_incidence")]
     pub max_incidence_deg: f64,
+    /// Points of a board within this distance (metres, in the board's plane) of its outline are
+    /// left out of the fit. A board's edge faces (its thickness) stand square to its face, so
+    /// the beams that hit them project onto the outline but lie up to the thickness behind the
+    /// face and pull the plane back: with 20 mm boards, about 0.5 mm on the origin. The
+    /// outline is each row's (bins of 5 x this up the board) outermost points along the board
+    /// and each column's outermost points up it. 0 keeps every point.
+    #[serde(default = "default_edge_margin")]
+    pub edge_margin_m: f64,
     /// Most refit-and-trim rounds (stops early when the trimmed sets no longer change).
     #[serde(default = "default_iterations")]
     pub max_iterations: usize,
@@ -223,6 +232,10 @@ fn default_trim() -> f64 {
 }
 fn default_max_incidence() -> f64 {
     80.0
+}
+fn default_edge_margin() -> f64 {
+    // 3 sigma of where a 12 mm range error moves a point in the plane at 60 deg incidence.
+    0.03
 }
 fn default_iterations() -> usize {
     8
@@ -314,6 +327,12 @@ impl Stage for Calibrate321 {
             return Err(StageError::param(
                 "estimate_range_slope",
                 "needs estimate_range_offset (the slope is estimated with the offset)",
+            ));
+        }
+        if !(0.0..=1.0).contains(&config.edge_margin_m) {
+            return Err(StageError::param(
+                "edge_margin_m",
+                format!("{} is outside [0, 1] metres", config.edge_margin_m),
             ));
         }
         if config.max_iterations == 0 {
@@ -722,10 +741,14 @@ impl Calibrate321 {
             slope: cfg.estimate_range_slope,
         };
         let min_cos = cfg.max_incidence_deg.to_radians().cos();
-        let moments: Vec<Moments> = roles
-            .iter()
-            .map(|c| Moments::gather(beams, &c.indices))
+        // The groups the fit draws from: the ground whole, each board without its outline.
+        let groups: Vec<Vec<u32>> = (0..3)
+            .map(|k| match k {
+                0 => roles[0].indices.clone(),
+                _ => away_from_outline(beams, roles[k], &roles[0].normal, cfg.edge_margin_m),
+            })
             .collect();
+        let moments: Vec<Moments> = groups.iter().map(|g| Moments::gather(beams, g)).collect();
         let mut bias = RangeBias {
             offset_m: if estimate.offset {
                 joint::best_offset(&moments, cfg.max_range_offset_m)
@@ -738,7 +761,7 @@ impl Calibrate321 {
             .iter()
             .map(|m| m.plane(bias.offset_m).plane)
             .collect();
-        let mut kept: Vec<Vec<u32>> = roles.iter().map(|c| c.indices.clone()).collect();
+        let mut kept = groups.clone();
         let mut rounds = 0;
         loop {
             rounds += 1;
@@ -749,7 +772,7 @@ impl Calibrate321 {
                         ROLE_NAMES[k],
                         roles[k].plane_id,
                         set.len(),
-                        roles[k].indices.len(),
+                        groups[k].len(),
                         cfg.min_points
                     )));
                 }
@@ -778,8 +801,7 @@ impl Calibrate321 {
             // Robust sigma of each plane in range units, over its whole group.
             let thresholds: Vec<f64> = (0..3)
                 .map(|k| {
-                    let mut abs: Vec<f64> = roles[k]
-                        .indices
+                    let mut abs: Vec<f64> = groups[k]
                         .par_iter()
                         .filter_map(|&i| {
                             let i = i as usize;
@@ -802,8 +824,7 @@ impl Calibrate321 {
                 .collect();
             let next: Vec<Vec<u32>> = (0..3)
                 .map(|k| {
-                    roles[k]
-                        .indices
+                    groups[k]
                         .par_iter()
                         .copied()
                         .filter(|&i| {
@@ -935,6 +956,56 @@ impl JointFit {
             self.fitted[2].plane,
         ]
     }
+}
+
+/// The points of a board farther than `margin` from its outline (see `edge_margin_m`), in the
+/// board's plane: u along the line it shares with the ground, v up the board. Each point is
+/// taken where its beam meets the plane, not projected square onto it: a range error moves a
+/// point along its beam, so a square projection would shift it across the outline by an
+/// amount of the error's sign, and the cut would keep the errors of one sign at each edge.
+fn away_from_outline(
+    beams: &Beams,
+    board: &Candidate,
+    ground_normal: &Vector3<f64>,
+    margin: f64,
+) -> Vec<u32> {
+    if margin <= 0.0 {
+        return board.indices.clone();
+    }
+    let u_axis = ground_normal.cross(&board.normal).normalize();
+    let v_axis = board.normal.cross(&u_axis);
+    let uv: Vec<(f64, f64)> = board
+        .indices
+        .iter()
+        .map(|&i| {
+            let (p, d) = (beams.point(i as usize), beams.direction(i as usize));
+            let along = board.normal.dot(&d);
+            // Without beam directions (or at grazing incidence) fall back to square projection.
+            let q = if along.abs() > 0.05 {
+                p - d * ((board.normal.dot(&p) - board.offset) / along)
+            } else {
+                p
+            };
+            (q.dot(&u_axis), q.dot(&v_axis))
+        })
+        .collect();
+    let bin = |t: f64| (t / (5.0 * margin)).floor() as i64;
+    // Outermost extent of each row (along u) and each column (along v).
+    let mut rows: HashMap<i64, (f64, f64)> = HashMap::new();
+    let mut columns: HashMap<i64, (f64, f64)> = HashMap::new();
+    let widen = |range: &mut (f64, f64), t: f64| *range = (range.0.min(t), range.1.max(t));
+    for &(u, v) in &uv {
+        widen(rows.entry(bin(v)).or_insert((u, u)), u);
+        widen(columns.entry(bin(u)).or_insert((v, v)), v);
+    }
+    let inside = |t: f64, (lo, hi): (f64, f64)| t - lo > margin && hi - t > margin;
+    board
+        .indices
+        .iter()
+        .zip(&uv)
+        .filter(|(_, &(u, v))| inside(u, rows[&bin(v)]) && inside(v, columns[&bin(u)]))
+        .map(|(&i, _)| i)
+        .collect()
 }
 
 /// The calibration's own uncertainty: linear propagation of the plane parameters'

@@ -597,3 +597,89 @@ fn assert_within_issue_limits(label: &str, worst: [f64; 3]) {
     );
     assert!(worst[0] <= 0.02 && worst[1] <= 2.0 && worst[2] <= 1.0);
 }
+
+/// A 20 mm thick board 4 m wide, 3 m from the scanner: the beams that hit its edge faces are
+/// dropped, the face's inner points are kept, and the cut does not select range errors of one
+/// sign (each point is placed where its beam meets the plane).
+#[test]
+fn a_boards_edge_faces_are_left_out_without_biasing_the_face() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let noise = Normal::new(0.0, 0.012).unwrap();
+    // The face is the plane y = 3 (seen from R's origin), the board behind it to y = 3.02.
+    let (mut points, mut truth_error, mut on_edge) = (vec![], vec![], vec![]);
+    let mut push = |p: Vector3<f64>, edge: bool, rng: &mut rand_chacha::ChaCha8Rng| {
+        let e = noise.sample(rng);
+        points.push(p + p.normalize() * e);
+        truth_error.push(e);
+        on_edge.push(edge);
+    };
+    for i in 0..=200 {
+        for j in 0..=100 {
+            let (x, z) = (-2.0 + 0.02 * i as f64, 0.02 * j as f64 - 1.0);
+            push(Vector3::new(x, 3.0, z), false, &mut rng);
+        }
+        // The top edge face (the side face at x = 2 follows).
+        for t in [0.004, 0.01, 0.016] {
+            push(
+                Vector3::new(-2.0 + 0.02 * i as f64, 3.0 + t, 1.0),
+                true,
+                &mut rng,
+            );
+        }
+    }
+    for j in 0..=100 {
+        for t in [0.004, 0.01, 0.016] {
+            push(
+                Vector3::new(2.0, 3.0 + t, 0.02 * j as f64 - 1.0),
+                true,
+                &mut rng,
+            );
+        }
+    }
+    let f32s = |axis: usize| points.iter().map(|p| p[axis] as f32).collect::<Vec<_>>();
+    let (x, y, z) = (f32s(0), f32s(1), f32s(2));
+    // Beam angles of each direction d = Rz(alpha) (0, cos theta, sin theta).
+    let alpha: Vec<f32> = points
+        .iter()
+        .map(|p| (-p.x).atan2(p.y).to_degrees() as f32)
+        .collect();
+    let theta: Vec<f32> = points
+        .iter()
+        .map(|p| (p.z / p.norm()).asin().to_degrees() as f32)
+        .collect();
+    let beams = Beams {
+        x: &x,
+        y: &y,
+        z: &z,
+        directions: Some((&alpha, &theta)),
+    };
+    let board = Candidate {
+        plane_id: 2,
+        indices: (0..points.len() as u32).collect(),
+        normal: Vector3::y(),
+        offset: 3.0,
+    };
+    let kept = away_from_outline(&beams, &board, &Vector3::z(), 0.03);
+    assert!(kept.iter().all(|&i| !on_edge[i as usize]));
+    let kept_set: std::collections::HashSet<u32> = kept.iter().copied().collect();
+    for (i, p) in points.iter().enumerate() {
+        let inner = !on_edge[i] && p.x.abs() < 1.8 && p.z.abs() < 0.8;
+        assert!(
+            !inner || kept_set.contains(&(i as u32)),
+            "inner point {i} dropped"
+        );
+    }
+    let mean_error = kept.iter().map(|&i| truth_error[i as usize]).sum::<f64>() / kept.len() as f64;
+    // 1-sigma of the mean of ~19,000 errors of 12 mm is 0.09 mm.
+    assert!(
+        mean_error.abs() < 0.3e-3,
+        "mean range error of kept points {mean_error}"
+    );
+    // No margin, no cut.
+    assert_eq!(
+        away_from_outline(&beams, &board, &Vector3::z(), 0.0).len(),
+        points.len()
+    );
+}
