@@ -53,6 +53,10 @@ stages:
     # Range error = offset + slope x (beam angle - 90 deg), both estimated from this sweep
     # (the ground spans the whole fan) and subtracted by every truck pipeline's deskew.
     estimate_range_slope: true
+    # The calibration checks its own 1-sigma (defaults: max_axis_sigma_deg 0.01,
+    # max_origin_sigma_mm 1.0). A target too small, too far or swept too fast gets a warning in
+    # the log and in the file's diagnostics.warnings, naming the plane to blame; to refuse it:
+    #   weak_target: fail
     # Hints are optional: without them the ground is the plane normal to the rotation axis and
     # the right-hand rule orders the two boards. Give both to pin the boards explicitly:
     #   board_x_hint: [1, 0, 0]

@@ -130,7 +130,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
     };
     let cal_check = compare_calibration(&calibration, &cal_sim.truth);
     println!(
-        "calibration ({t_cal:.2} s): rotation error {:.4} deg, origin error {:.2} mm, range offset {:.1} ± {:.1} mm (true {:.1} mm)",
+        "calibration ({t_cal:.2} s): rotation error {:.4} deg, origin error {:.2} mm, range offset {:.2} ± {:.2} mm (true {:.2} mm)",
         cal_check.rotation_error_deg,
         cal_check.origin_error_mm,
         calibration.range_offset_m * 1000.0,
