@@ -95,16 +95,21 @@ fn full_sweep(scene: &str, bias_slope_m_per_deg: f64) -> CalibrationEvaluation {
     )
 }
 
-#[test]
-#[ignore]
-fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
-    let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml", 0.0);
-    assert_honest(&e);
+/// The issue's limits: rotation 0.02 deg, origin 2 mm, range offset 1 mm.
+fn assert_within_limits(e: &CalibrationEvaluation) {
     let s = &e.summary;
     assert!(
         s.worst_rotation_deg <= 0.02 && s.worst_origin_mm <= 2.0 && s.worst_offset_mm <= 1.0,
         "{s:?}"
     );
+}
+
+#[test]
+#[ignore]
+fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
+    let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml", 0.0);
+    assert_honest(&e);
+    assert_within_limits(&e);
 }
 
 /// The bay again with its scanner's range error slope (0.05 mm/deg), which calibrate.yaml
@@ -114,7 +119,7 @@ fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
 fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
     let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 5e-5);
     assert_honest(&e);
-    assert!(e.summary.worst_offset_mm <= 1.0, "{:?}", e.summary);
+    assert_within_limits(&e);
     assert!(
         e.runs
             .iter()
@@ -126,8 +131,9 @@ fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
 
 #[test]
 #[ignore]
-fn bay_errors_stay_within_the_reported_sigma_over_seeds_modes_and_bias() {
+fn bay_meets_the_issue_limits_over_seeds_modes_and_bias() {
     let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 0.0);
     assert_honest(&e);
-    assert!(e.summary.worst_offset_mm <= 1.0, "{:?}", e.summary);
+    assert_within_limits(&e);
+    assert!(e.runs.iter().all(|r| r.warnings.is_empty()), "{:?}", e.runs);
 }
