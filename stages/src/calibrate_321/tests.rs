@@ -186,27 +186,36 @@ fn without_offset_estimation_a_bias_moves_the_frame() {
     assert_eq!(cal.range_offset_m, 0.0);
 }
 
-#[test]
-fn board_hints_select_the_boards_and_a_swap_is_refused() {
-    let truth = generate(&Sweep::new(4, MODE_05_50HZ, 0.0));
+/// The true normals in R of board 2 and board 3: board 2 is near the W plane y = 0, board 3
+/// near x = 0, so their normals are W's y and x.
+fn true_board_normals(truth: &Generated) -> (Vector3<f64>, Vector3<f64>) {
     let r = truth
         .rotation_from_world
         .fixed_view::<3, 3>(0, 0)
         .into_owned();
-    // Board 2 is near the W plane y = 0, board 3 near x = 0: their normals are W's y and x.
-    let (nx, ny) = (r * Vector3::y(), r * Vector3::x());
-    let hinted =
-        stage(json!({ "board_x_hint": [nx.x, nx.y, nx.z], "board_y_hint": [ny.x, ny.y, ny.z] }));
-    let cal = run_cloud(&hinted, truth.cloud.clone()).unwrap();
+    (r * Vector3::y(), r * Vector3::x())
+}
+
+/// The stage with these board hints (board 2's, then board 3's).
+fn hinted(board_x: Vector3<f64>, board_y: Vector3<f64>) -> Calibrate321 {
+    stage(json!({
+        "board_x_hint": [board_x.x, board_x.y, board_x.z],
+        "board_y_hint": [board_y.x, board_y.y, board_y.z],
+    }))
+}
+
+#[test]
+fn board_hints_select_the_boards_and_a_swap_is_refused() {
+    let truth = generate(&Sweep::new(4, MODE_05_50HZ, 0.0));
+    let (nx, ny) = true_board_normals(&truth);
+    let cal = run_cloud(&hinted(nx, ny), truth.cloud.clone()).unwrap();
     let (rot, origin, _) = errors(&cal, &truth, 0.0);
     assert!(rot < 0.02 && origin < 2.0);
     assert_eq!(
         cal.diagnostics["planes"][1]["plane_id"],
         json!(truth.board_ids[0])
     );
-    let swapped =
-        stage(json!({ "board_x_hint": [ny.x, ny.y, ny.z], "board_y_hint": [nx.x, nx.y, nx.z] }));
-    let e = run_cloud(&swapped, truth.cloud.clone())
+    let e = run_cloud(&hinted(ny, nx), truth.cloud.clone())
         .unwrap_err()
         .to_string();
     assert!(e.contains("wrong way round"), "{e}");
@@ -224,14 +233,10 @@ fn a_missing_board_is_named() {
         e.contains("a board is missing") && e.contains("found #"),
         "{e}"
     );
-    let r = truth
-        .rotation_from_world
-        .fixed_view::<3, 3>(0, 0)
-        .into_owned();
-    let (nx, ny) = (r * Vector3::y(), r * Vector3::x());
-    let hinted =
-        stage(json!({ "board_x_hint": [nx.x, nx.y, nx.z], "board_y_hint": [ny.x, ny.y, ny.z] }));
-    let e = run_cloud(&hinted, truth.cloud).unwrap_err().to_string();
+    let (nx, ny) = true_board_normals(&truth);
+    let e = run_cloud(&hinted(nx, ny), truth.cloud)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("plane 3 (board over y) missing"), "{e}");
 }
 
