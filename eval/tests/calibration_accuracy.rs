@@ -54,9 +54,9 @@ fn assert_honest(e: &CalibrationEvaluation) {
 }
 
 /// One bay sweep with a 20 mm range bias and the bay scanner's 0.05 mm/deg slope, in the
-/// default suite: the bay's target is 9 m from the scanner, so the frame is only as good as
-/// its reported sigma (~0.025 deg, ~1 mm; README "Accuracy"), but offset and slope are
-/// recovered.
+/// default suite: offset and slope are recovered, and the frame is as precise as the bay's
+/// target allows (a 4 m board 9 m away, swept at 4 deg/s: ~0.005 deg, ~0.5 mm) with no
+/// weak-target warning.
 #[test]
 fn bay_sweep_through_the_calibration_pipeline() {
     let e = run(
@@ -73,10 +73,15 @@ fn bay_sweep_through_the_calibration_pipeline() {
     // The geometry's precision, as the fit reports it (a change here means a change in what
     // the estimator uses).
     assert!(
-        r.rotation_sigma_deg > 0.01 && r.rotation_sigma_deg < 0.04,
+        r.rotation_sigma_deg > 0.002 && r.rotation_sigma_deg < 0.01,
         "{r:?}"
     );
-    assert!(r.origin_sigma_mm > 0.5 && r.origin_sigma_mm < 2.0, "{r:?}");
+    assert!(r.origin_sigma_mm > 0.2 && r.origin_sigma_mm < 1.0, "{r:?}");
+    assert!(
+        r.rotation_err_deg <= 0.02 && r.origin_err_mm <= 2.0,
+        "{r:?}"
+    );
+    assert!(r.warnings.is_empty(), "{r:?}");
 }
 
 /// 5 seeds x both scanner modes x range bias 0 / 20 mm.
@@ -90,16 +95,21 @@ fn full_sweep(scene: &str, bias_slope_m_per_deg: f64) -> CalibrationEvaluation {
     )
 }
 
-#[test]
-#[ignore]
-fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
-    let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml", 0.0);
-    assert_honest(&e);
+/// The issue's limits: rotation 0.02 deg, origin 2 mm, range offset 1 mm.
+fn assert_within_limits(e: &CalibrationEvaluation) {
     let s = &e.summary;
     assert!(
         s.worst_rotation_deg <= 0.02 && s.worst_origin_mm <= 2.0 && s.worst_offset_mm <= 1.0,
         "{s:?}"
     );
+}
+
+#[test]
+#[ignore]
+fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
+    let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml", 0.0);
+    assert_honest(&e);
+    assert_within_limits(&e);
 }
 
 /// The bay again with its scanner's range error slope (0.05 mm/deg), which calibrate.yaml
@@ -109,7 +119,7 @@ fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
 fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
     let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 5e-5);
     assert_honest(&e);
-    assert!(e.summary.worst_offset_mm <= 1.0, "{:?}", e.summary);
+    assert_within_limits(&e);
     assert!(
         e.runs
             .iter()
@@ -121,8 +131,9 @@ fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
 
 #[test]
 #[ignore]
-fn bay_errors_stay_within_the_reported_sigma_over_seeds_modes_and_bias() {
+fn bay_meets_the_issue_limits_over_seeds_modes_and_bias() {
     let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 0.0);
     assert_honest(&e);
-    assert!(e.summary.worst_offset_mm <= 1.0, "{:?}", e.summary);
+    assert_within_limits(&e);
+    assert!(e.runs.iter().all(|r| r.warnings.is_empty()), "{:?}", e.runs);
 }

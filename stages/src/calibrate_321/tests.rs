@@ -186,27 +186,36 @@ fn without_offset_estimation_a_bias_moves_the_frame() {
     assert_eq!(cal.range_offset_m, 0.0);
 }
 
-#[test]
-fn board_hints_select_the_boards_and_a_swap_is_refused() {
-    let truth = generate(&Sweep::new(4, MODE_05_50HZ, 0.0));
+/// The true normals in R of board 2 and board 3: board 2 is near the W plane y = 0, board 3
+/// near x = 0, so their normals are W's y and x.
+fn true_board_normals(truth: &Generated) -> (Vector3<f64>, Vector3<f64>) {
     let r = truth
         .rotation_from_world
         .fixed_view::<3, 3>(0, 0)
         .into_owned();
-    // Board 2 is near the W plane y = 0, board 3 near x = 0: their normals are W's y and x.
-    let (nx, ny) = (r * Vector3::y(), r * Vector3::x());
-    let hinted =
-        stage(json!({ "board_x_hint": [nx.x, nx.y, nx.z], "board_y_hint": [ny.x, ny.y, ny.z] }));
-    let cal = run_cloud(&hinted, truth.cloud.clone()).unwrap();
+    (r * Vector3::y(), r * Vector3::x())
+}
+
+/// The stage with these board hints (board 2's, then board 3's).
+fn hinted(board_x: Vector3<f64>, board_y: Vector3<f64>) -> Calibrate321 {
+    stage(json!({
+        "board_x_hint": [board_x.x, board_x.y, board_x.z],
+        "board_y_hint": [board_y.x, board_y.y, board_y.z],
+    }))
+}
+
+#[test]
+fn board_hints_select_the_boards_and_a_swap_is_refused() {
+    let truth = generate(&Sweep::new(4, MODE_05_50HZ, 0.0));
+    let (nx, ny) = true_board_normals(&truth);
+    let cal = run_cloud(&hinted(nx, ny), truth.cloud.clone()).unwrap();
     let (rot, origin, _) = errors(&cal, &truth, 0.0);
     assert!(rot < 0.02 && origin < 2.0);
     assert_eq!(
         cal.diagnostics["planes"][1]["plane_id"],
         json!(truth.board_ids[0])
     );
-    let swapped =
-        stage(json!({ "board_x_hint": [ny.x, ny.y, ny.z], "board_y_hint": [nx.x, nx.y, nx.z] }));
-    let e = run_cloud(&swapped, truth.cloud.clone())
+    let e = run_cloud(&hinted(ny, nx), truth.cloud.clone())
         .unwrap_err()
         .to_string();
     assert!(e.contains("wrong way round"), "{e}");
@@ -224,15 +233,49 @@ fn a_missing_board_is_named() {
         e.contains("a board is missing") && e.contains("found #"),
         "{e}"
     );
-    let r = truth
-        .rotation_from_world
-        .fixed_view::<3, 3>(0, 0)
-        .into_owned();
-    let (nx, ny) = (r * Vector3::y(), r * Vector3::x());
-    let hinted =
-        stage(json!({ "board_x_hint": [nx.x, nx.y, nx.z], "board_y_hint": [ny.x, ny.y, ny.z] }));
-    let e = run_cloud(&hinted, truth.cloud).unwrap_err().to_string();
+    let (nx, ny) = true_board_normals(&truth);
+    let e = run_cloud(&hinted(nx, ny), truth.cloud)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("plane 3 (board over y) missing"), "{e}");
+}
+
+#[test]
+fn a_weak_target_is_named_and_can_fail_the_calibration() {
+    let truth = generate(&Sweep::new(7, MODE_05_50HZ, 0.0));
+    let cal = run_cloud(&stage(json!({})), truth.cloud.clone()).unwrap();
+    let sigma = &cal.diagnostics["sigma"];
+    let axis_deg = ["x", "y", "z"]
+        .map(|a| sigma["axes_deg"][a].as_f64().unwrap())
+        .into_iter()
+        .fold(0.0, f64::max);
+    let origin_mm = sigma["origin_total_mm"].as_f64().unwrap();
+    let warnings = |options: Value| -> Vec<String> {
+        let cal = run_cloud(&stage(options), truth.cloud.clone()).unwrap();
+        serde_json::from_value(cal.diagnostics["warnings"].clone()).unwrap()
+    };
+    let loose =
+        json!({ "max_axis_sigma_deg": 2.0 * axis_deg, "max_origin_sigma_mm": 2.0 * origin_mm });
+    assert!(warnings(loose).is_empty());
+    let tight =
+        json!({ "max_axis_sigma_deg": 0.5 * axis_deg, "max_origin_sigma_mm": 0.5 * origin_mm });
+    let w = warnings(tight.clone());
+    assert_eq!(w.len(), 2, "{w:?}");
+    // W's yaw rests on board 2 alone, so the worst axis is blamed on it.
+    assert!(
+        w[0].contains("max_axis_sigma_deg") && w[0].contains("from plane 2 (board over x)"),
+        "{w:?}"
+    );
+    assert!(w[1].contains("max_origin_sigma_mm"), "{w:?}");
+    let mut failing = tight;
+    failing["weak_target"] = json!("fail");
+    let e = run_cloud(&stage(failing), truth.cloud.clone())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("weak_target is `fail`") && e.contains("max_axis_sigma_deg"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -558,4 +601,90 @@ fn assert_within_issue_limits(label: &str, worst: [f64; 3]) {
         worst[0], worst[1], worst[2]
     );
     assert!(worst[0] <= 0.02 && worst[1] <= 2.0 && worst[2] <= 1.0);
+}
+
+/// A 20 mm thick board 4 m wide, 3 m from the scanner: the beams that hit its edge faces are
+/// dropped, the face's inner points are kept, and the cut does not select range errors of one
+/// sign (each point is placed where its beam meets the plane).
+#[test]
+fn a_boards_edge_faces_are_left_out_without_biasing_the_face() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let noise = Normal::new(0.0, 0.012).unwrap();
+    // The face is the plane y = 3 (seen from R's origin), the board behind it to y = 3.02.
+    let (mut points, mut truth_error, mut on_edge) = (vec![], vec![], vec![]);
+    let mut push = |p: Vector3<f64>, edge: bool, rng: &mut rand_chacha::ChaCha8Rng| {
+        let e = noise.sample(rng);
+        points.push(p + p.normalize() * e);
+        truth_error.push(e);
+        on_edge.push(edge);
+    };
+    for i in 0..=200 {
+        for j in 0..=100 {
+            let (x, z) = (-2.0 + 0.02 * i as f64, 0.02 * j as f64 - 1.0);
+            push(Vector3::new(x, 3.0, z), false, &mut rng);
+        }
+        // The top edge face (the side face at x = 2 follows).
+        for t in [0.004, 0.01, 0.016] {
+            push(
+                Vector3::new(-2.0 + 0.02 * i as f64, 3.0 + t, 1.0),
+                true,
+                &mut rng,
+            );
+        }
+    }
+    for j in 0..=100 {
+        for t in [0.004, 0.01, 0.016] {
+            push(
+                Vector3::new(2.0, 3.0 + t, 0.02 * j as f64 - 1.0),
+                true,
+                &mut rng,
+            );
+        }
+    }
+    let f32s = |axis: usize| points.iter().map(|p| p[axis] as f32).collect::<Vec<_>>();
+    let (x, y, z) = (f32s(0), f32s(1), f32s(2));
+    // Beam angles of each direction d = Rz(alpha) (0, cos theta, sin theta).
+    let alpha: Vec<f32> = points
+        .iter()
+        .map(|p| (-p.x).atan2(p.y).to_degrees() as f32)
+        .collect();
+    let theta: Vec<f32> = points
+        .iter()
+        .map(|p| (p.z / p.norm()).asin().to_degrees() as f32)
+        .collect();
+    let beams = Beams {
+        x: &x,
+        y: &y,
+        z: &z,
+        directions: Some((&alpha, &theta)),
+    };
+    let board = Candidate {
+        plane_id: 2,
+        indices: (0..points.len() as u32).collect(),
+        normal: Vector3::y(),
+        offset: 3.0,
+    };
+    let kept = away_from_outline(&beams, &board, &Vector3::z(), 0.03);
+    assert!(kept.iter().all(|&i| !on_edge[i as usize]));
+    let kept_set: std::collections::HashSet<u32> = kept.iter().copied().collect();
+    for (i, p) in points.iter().enumerate() {
+        let inner = !on_edge[i] && p.x.abs() < 1.8 && p.z.abs() < 0.8;
+        assert!(
+            !inner || kept_set.contains(&(i as u32)),
+            "inner point {i} dropped"
+        );
+    }
+    let mean_error = kept.iter().map(|&i| truth_error[i as usize]).sum::<f64>() / kept.len() as f64;
+    // 1-sigma of the mean of ~19,000 errors of 12 mm is 0.09 mm.
+    assert!(
+        mean_error.abs() < 0.3e-3,
+        "mean range error of kept points {mean_error}"
+    );
+    // No margin, no cut.
+    assert_eq!(
+        away_from_outline(&beams, &board, &Vector3::z(), 0.0).len(),
+        points.len()
+    );
 }
