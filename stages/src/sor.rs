@@ -42,9 +42,10 @@
 //! candidate sets, each leaf picking its own out of the answer; a leaf whose neighbourhood is
 //! wider than its cell (sparse regions) makes its own query. So the tree is descended about
 //! once per 100 points instead of once per point. Each point then picks its neighbours among
-//! its leaf's candidates by brute force: f32 distances to all of them (vectorised), the
-//! k + 1 nearest in f32, and exact f64 distances only for those and the few others that f32
-//! rounding could reorder.
+//! its leaf's candidates by brute force: f32 distances to all of them (vectorised), a short
+//! sort of those within a triangle-inequality bound (about twice the k + 1 needed), and exact
+//! f64 distances only for the k + 1 nearest in f32 and the few others that f32 rounding could
+//! reorder.
 
 use std::num::NonZeroUsize;
 
