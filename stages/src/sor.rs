@@ -172,28 +172,34 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
     let scale = ((1u64 << 21) - 1) as f64 / extent;
     // `+ 0.0` turns -0.0 into +0.0 so equal values have equal bits.
     let bits = |v: f32| (v + 0.0).to_bits();
-    let mut keys: Vec<(u64, [u32; 3], u32)> = (0..n)
+    let bits_of = |i: u32| {
+        let i = i as usize;
+        [bits(cloud.x[i]), bits(cloud.y[i]), bits(cloud.z[i])]
+    };
+    let mut keys: Vec<(u64, u32)> = (0..n)
         .into_par_iter()
         .map(|i| {
             let q = |v: f32, lo: f64| (((v as f64 - lo) * scale) as u64).min((1 << 21) - 1);
             let code = spread_bits_3(q(cloud.x[i], lo.x))
                 | (spread_bits_3(q(cloud.y[i], lo.y)) << 1)
                 | (spread_bits_3(q(cloud.z[i], lo.z)) << 2);
-            (
-                code,
-                [bits(cloud.x[i]), bits(cloud.y[i]), bits(cloud.z[i])],
-                i as u32,
-            )
+            (code, i as u32)
         })
         .collect();
-    // The full key (code, exact bits) makes identical points adjacent.
-    keys.par_sort_unstable_by_key(|&(code, b, _)| (code, b));
+    // Sorting small (code, index) pairs by code alone is cheaper than sorting by the full
+    // key (code, exact bits). Points with one code are rarely distinct, so only those runs are
+    // then sorted by their bits, which makes identical points adjacent.
+    keys.par_sort_unstable_by_key(|&(code, _)| code);
+    keys.par_chunk_by_mut(|a, b| a.0 == b.0)
+        .filter(|run| run.len() > 1)
+        .for_each(|run| run.sort_unstable_by_key(|&(_, i)| bits_of(i)));
     let mut points = Vec::with_capacity(n);
     let mut codes = Vec::with_capacity(n);
     let mut multiplicity: Vec<u32> = Vec::with_capacity(n);
     let mut of_point = vec![0u32; n];
     let mut prev: Option<(u64, [u32; 3])> = None;
-    for &(code, b, i) in &keys {
+    for &(code, i) in &keys {
+        let b = bits_of(i);
         if prev != Some((code, b)) {
             points.push([
                 f32::from_bits(b[0]),
@@ -262,7 +268,7 @@ struct Scratch {
     /// (f32 squared distance bits, index into the candidates) of those that pass the f32
     /// prefilter.
     passing: Vec<u64>,
-    /// (exact squared distance, position) of the nearest of one point.
+    /// (exact distance, position) of the nearest of one point.
     near: Vec<(f64, u32)>,
 }
 
@@ -300,6 +306,25 @@ fn coarse_distances(p: &[f32; 3], [x, y, z]: &[Vec<f32>; 3], out: &mut Vec<f32>)
         let (dx, dy, dz) = (px - x, py - y, pz - z);
         dx * dx + dy * dy + dz * dz
     }));
+}
+
+/// The candidates `j` with `coarse[j] <= bound2`, as (f32 squared distance bits, `j`) in one
+/// integer appended to `out`: non-negative floats order like their bits, so integer order is
+/// distance order. About a fifth pass, so the comparisons make a bit mask per 32 candidates
+/// (vectorised) and only the set bits are visited, without a branch per candidate.
+fn keys_within(coarse: &[f32], bound2: f32, out: &mut Vec<u64>) {
+    // 32-bit masks: four lanes per SSE vector.
+    for (word, chunk) in coarse.chunks(32).enumerate() {
+        let mut mask = chunk
+            .iter()
+            .enumerate()
+            .fold(0u32, |m, (i, &d2)| m | (u32::from(d2 <= bound2) << i));
+        while mask != 0 {
+            let i = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            out.push((u64::from(chunk[i].to_bits()) << 32) | (word * 32 + i) as u64);
+        }
+    }
 }
 
 /// Splits the Morton-sorted positions into the cells of the implicit octree: maximal runs
@@ -561,18 +586,10 @@ fn leaf_means(
         scratch.coarse.clear();
         coarse_distances(p, &scratch.cand, &mut scratch.coarse);
         let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
-        // The candidates that pass, as (f32 squared distance bits, index) in one integer:
-        // non-negative floats order like their bits, so integer order is distance order.
-        // Written without a branch (few pass).
         let passing = &mut scratch.passing;
-        passing.resize(scratch.coarse.len(), 0);
-        let mut count = 0;
-        for (j, &d2) in scratch.coarse.iter().enumerate() {
-            passing[count] = (u64::from(d2.to_bits()) << 32) | j as u64;
-            count += (d2 <= coarse_bound2) as usize;
-        }
-        debug_assert!(count >= query_len.get());
-        let passing = &mut passing[..count];
+        passing.clear();
+        keys_within(&scratch.coarse, coarse_bound2, passing);
+        debug_assert!(passing.len() >= query_len.get());
         // Ascending f32 distances (a short integer sort).
         passing.sort_unstable();
         // f32 distances are within a few 1e-7 (relative) of the exact ones, so every exact
@@ -586,24 +603,26 @@ fn leaf_means(
         near.clear();
         for &key in &passing[..chosen] {
             let j = (key & u64::from(u32::MAX)) as usize;
-            let exact = squared_distance(p, &[cx[j], cy[j], cz[j]]);
+            // The square root here, where the points are independent, rather than in the
+            // summation, whose dependency chain would wait for each one.
+            let exact = distance(p, &[cx[j], cy[j], cz[j]]);
             near.push((exact, scratch.cand_item[j]));
         }
         // Ascending exact distances (non-negative: bit order is value order).
-        near.sort_unstable_by_key(|&(d2, _)| d2.to_bits());
-        previous = Some((p, near[query_len.get() - 1].0.sqrt()));
+        near.sort_unstable_by_key(|&(d, _)| d.to_bits());
+        previous = Some((p, near[query_len.get() - 1].0));
         *mean = mean_of_nearest(near, start + offset, &run.unique.multiplicity, run.k);
     }
 }
 
-/// Mean distance from position `u` to its `k` nearest neighbours, given the positions nearest
-/// to it (ascending, `u` itself among them) and the multiplicities.
+/// Mean distance from position `u` to its `k` nearest neighbours, given the distances to the
+/// positions nearest to it (ascending, `u` itself among them) and the multiplicities.
 fn mean_of_nearest(nearest: &[(f64, u32)], u: usize, multiplicity: &[u32], k: usize) -> f64 {
     let mut remaining = k;
     // The other copies of this position are neighbours at distance 0.
     remaining -= (multiplicity[u] as usize - 1).min(remaining);
     let mut sum = 0.0f64;
-    for &(d2, v) in nearest {
+    for &(d, v) in nearest {
         if remaining == 0 {
             break;
         }
@@ -611,7 +630,6 @@ fn mean_of_nearest(nearest: &[(f64, u32)], u: usize, multiplicity: &[u32], k: us
         if v == u {
             continue;
         }
-        let d = d2.sqrt();
         // Add once per copy (not `take * d`) so the sum is the brute-force sum.
         for _ in 0..(multiplicity[v] as usize).min(remaining) {
             sum += d;
