@@ -308,12 +308,11 @@ fn coarse_distances(p: &[f32; 3], [x, y, z]: &[Vec<f32>; 3], out: &mut Vec<f32>)
     }));
 }
 
-/// The candidates `j` with `coarse[j] <= bound2`, as (f32 squared distance bits, `j`) in one
-/// integer appended to `out`: non-negative floats order like their bits, so integer order is
-/// distance order. About a fifth pass, so the comparisons make a bit mask per 32 candidates
-/// (vectorised) and only the set bits are visited, without a branch per candidate.
-fn keys_within(coarse: &[f32], bound2: f32, out: &mut Vec<u64>) {
-    // 32-bit masks: four lanes per SSE vector.
+/// Calls `f(j, coarse[j])` for each `j` with `coarse[j] <= bound2`, in order. Typically a
+/// fifth pass or fewer, which a branch per value would mispredict often: the comparisons make
+/// a bit mask per 32 values instead (vectorised, four lanes per SSE vector) and only the set
+/// bits are visited.
+fn for_each_within(coarse: &[f32], bound2: f32, mut f: impl FnMut(usize, f32)) {
     for (word, chunk) in coarse.chunks(32).enumerate() {
         let mut mask = chunk
             .iter()
@@ -322,7 +321,7 @@ fn keys_within(coarse: &[f32], bound2: f32, out: &mut Vec<u64>) {
         while mask != 0 {
             let i = mask.trailing_zeros() as usize;
             mask &= mask - 1;
-            out.push((u64::from(chunk[i].to_bits()) << 32) | (word * 32 + i) as u64);
+            f(word * 32 + i, chunk[i]);
         }
     }
 }
@@ -493,12 +492,11 @@ fn group_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, o
         let radius2 = margin(shape.reach + 2.0 * shape.rho).powi(2) as f32;
         scratch.coarse.clear();
         coarse_distances(&shape.centre, &scratch.shared, &mut scratch.coarse);
-        scratch.found.clear();
-        for (&d2, &item) in scratch.coarse.iter().zip(&scratch.shared_item) {
-            if d2 <= radius2 {
-                scratch.found.push((d2.to_bits(), item));
-            }
-        }
+        let (found, shared_item) = (&mut scratch.found, &scratch.shared_item);
+        found.clear();
+        for_each_within(&scratch.coarse, radius2, |j, d2| {
+            found.push((d2.to_bits(), shared_item[j]));
+        });
         leaf_means(run, (s, e), shape, scratch, out);
     }
     scratch.leaves = leaves;
@@ -588,7 +586,11 @@ fn leaf_means(
         let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
         let passing = &mut scratch.passing;
         passing.clear();
-        keys_within(&scratch.coarse, coarse_bound2, passing);
+        // As (f32 squared distance bits, index) in one integer: non-negative floats order
+        // like their bits, so integer order is distance order.
+        for_each_within(&scratch.coarse, coarse_bound2, |j, d2| {
+            passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
+        });
         debug_assert!(passing.len() >= query_len.get());
         // Ascending f32 distances (a short integer sort).
         passing.sort_unstable();
