@@ -38,12 +38,13 @@
 //! positions each). The positions within `r + 2 rho` of a leaf's centre (`r` the distance
 //! from the centre to its k+1-th nearest position, `rho` the leaf's radius) are a candidate
 //! set that holds the neighbours of every point of the leaf (see `leaf_means`). The leaves of
-//! one octree cell of at most 512 positions share one radius query that holds all their
+//! one octree cell of at most 1024 positions share one radius query that holds all their
 //! candidate sets, each leaf picking its own out of the answer; a leaf whose neighbourhood is
-//! wider than its cell (sparse regions) makes its own query. So the tree is descended about
-//! once per 100 points instead of once per point. Each point then picks its neighbours among
-//! its leaf's candidates by brute force: f32 distances to all of them (vectorised), a short
-//! sort of those within a triangle-inequality bound (about twice the k + 1 needed), and exact
+//! wider than its cell (sparse regions) makes its own query. So the tree is descended at most
+//! about once per 100 points instead of once per point. Each point then picks its neighbours
+//! among its leaf's candidates by brute force: f32 distances to all of them and comparison
+//! masks (vectorised), a short sort of those within a triangle-inequality bound (about twice
+//! the k + 1 needed), and exact
 //! f64 distances only for the k + 1 nearest in f32 and the few others that f32 rounding could
 //! reorder.
 
@@ -228,8 +229,9 @@ const MAX_BLOCK: usize = 64;
 /// costs tens of thousands of instructions, so one query for the leaves of a cell, each leaf
 /// then picking its candidates out of the answer (vectorised f32 distances), costs less than
 /// one per leaf: on the peers' 1,000,000-point cloud, 512 gave 4,000 shared queries (and
-/// 5,400 for leaves in sparse regions) instead of 41,000, and 5% fewer instructions overall.
-const MAX_GROUP: usize = 512;
+/// 5,400 for leaves in sparse regions) instead of 41,000, and 5% fewer instructions overall;
+/// 1024 took 2% less time than 512 and 5% less than 2048 (larger answers to scan per leaf).
+const MAX_GROUP: usize = 1024;
 
 /// A leaf is halved when its radius exceeds this many times the neighbourhood radius at its
 /// centre. A wider leaf has a larger candidate set, but every halving costs two more tree
