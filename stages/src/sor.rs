@@ -236,8 +236,9 @@ const MAX_GROUP: usize = 1024;
 /// A leaf is halved when its radius exceeds this many times the neighbourhood radius at its
 /// centre. A wider leaf has a larger candidate set, but every halving costs two more tree
 /// descents, which are dearer than a few more (vectorised) candidates: on the peers'
-/// 1,000,000-point cloud, 1 gave 400k descents and 4 gave 80k and 40% less time.
-const SPLIT_RATIO: f64 = 4.0;
+/// 1,000,000-point cloud, 1 gave 400k descents and 4 gave 80k and 40% less time; with the
+/// masks that pick candidates (cheaper candidates), 6 took about 3% less time than 4.
+const SPLIT_RATIO: f64 = 6.0;
 
 /// What every block of one run shares.
 struct Run<'a> {
