@@ -37,8 +37,8 @@ stages:
     inputs: [deskew]
     calibration: ${calibration}
   # No `sor` stage: segment_bed finds surfaces as dense layers and bed_corners trims each fit,
-  # so dust does not move the figures, and SOR would cost more than the rest of the pipeline
-  # (README, "Speed").
+  # so dust does not move the figures, and SOR would cost about as much as the rest of the
+  # pipeline (README, "Speed").
   segment:
     type: segment_bed
     inputs: [transform]
