@@ -147,14 +147,7 @@ fn run_one(
             .sqrt(),
         origin_sigma_mm: sigma["origin_total_mm"].as_f64().unwrap_or(f64::NAN),
         offset_sigma_mm: cal.range_offset_sigma_m * 1e3,
-        warnings: cal.diagnostics["warnings"]
-            .as_array()
-            .map(|w| {
-                w.iter()
-                    .filter_map(|s| s.as_str().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default(),
+        warnings: serde_json::from_value(cal.diagnostics["warnings"].clone()).unwrap_or_default(),
     })
 }
 

@@ -1061,22 +1061,19 @@ fn frame_sigma(fitted: &[PlaneAt], cov: &DMatrix<f64>) -> Option<FrameSigma> {
         Matrix3::from_fn(|r, col| out[(r, col)])
     };
     let variance = |b: usize, cols| covariance(b, cols).trace().max(0.0);
-    let mut share = [[0.0; 4]; 3];
-    for (column, b) in [1, 2, 3, 0].into_iter().enumerate() {
-        let total = variance(b, 0..9);
-        for (k, row) in share.iter_mut().enumerate() {
-            row[column] = if total > 0.0 {
-                variance(b, 3 * k..3 * k + 3) / total
-            } else {
-                0.0
-            };
-        }
-    }
-    let origin_r = covariance(0, 0..9);
+    // Blocks in the order of `share`'s columns: x, y, z axis, origin.
+    let blocks = [1, 2, 3, 0];
+    let total = blocks.map(|b| variance(b, 0..9));
+    let share = std::array::from_fn(|k| {
+        std::array::from_fn(|column| match total[column] {
+            t if t > 0.0 => variance(blocks[column], 3 * k..3 * k + 3) / t,
+            _ => 0.0,
+        })
+    });
     let rot_wr = base.rotation().transpose();
     Some(FrameSigma {
-        origin_w: rot_wr * origin_r * rot_wr.transpose(),
-        axes_deg: [1, 2, 3].map(|b| variance(b, 0..9).sqrt().to_degrees()),
+        origin_w: rot_wr * covariance(0, 0..9) * rot_wr.transpose(),
+        axes_deg: [total[0], total[1], total[2]].map(|v| v.sqrt().to_degrees()),
         share,
     })
 }

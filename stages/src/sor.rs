@@ -131,10 +131,7 @@ impl SorResult {
 /// Distance between two stored points, the definition every SOR computation uses.
 #[inline(always)]
 pub fn distance(a: &[f32; 3], b: &[f32; 3]) -> f64 {
-    let dx = a[0] as f64 - b[0] as f64;
-    let dy = a[1] as f64 - b[1] as f64;
-    let dz = a[2] as f64 - b[2] as f64;
-    (dx * dx + dy * dy + dz * dz).sqrt()
+    squared_distance(a, b).sqrt()
 }
 
 /// Distinct positions of a cloud in Morton order, with multiplicities.
@@ -400,12 +397,10 @@ fn kth_smallest(values: &mut [f64], query_len: NonZeroUsize) -> f64 {
 fn leaf_shape(run: &Run, block: &[[f32; 3]], around: &[[f32; 3]], scratch: &mut Scratch) -> Shape {
     let (centre, rho) = centre_and_radius(block);
     let own = &mut scratch.own;
-    let reach2 = if block.len() >= run.query_len.get() || around.len() >= run.query_len.get() {
-        let from = if block.len() >= run.query_len.get() {
-            block
-        } else {
-            around
-        };
+    let enough = [block, around]
+        .into_iter()
+        .find(|from| from.len() >= run.query_len.get());
+    let reach2 = if let Some(from) = enough {
         own.clear();
         own.extend(from.iter().map(|p| squared_distance(&centre, p)));
         kth_smallest(own, run.query_len)
@@ -579,8 +574,7 @@ fn leaf_means(
         if let Some((q, d)) = previous {
             bound = bound.min(d + squared_distance(p, q).sqrt());
         }
-        let bound = bound * (1.0 + 1e-5) + 1e-9;
-        let bound2 = bound * bound;
+        let bound2 = margin(bound).powi(2);
         // f32 distances first (vectorised); their relative error is far below the margin
         // of the f32 bound, and the candidates that pass get the exact f64 distance.
         let [cx, cy, cz] = &scratch.cand;
