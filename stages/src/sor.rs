@@ -268,6 +268,8 @@ struct Scratch {
     /// (f32 squared distance bits, index into the candidates) of those that pass the f32
     /// prefilter.
     passing: Vec<u64>,
+    /// A buffer for sorting `passing`.
+    sorted: Vec<u64>,
     /// (exact distance, position) of the nearest of one point.
     near: Vec<(f64, u32)>,
 }
@@ -286,6 +288,7 @@ impl Scratch {
             cand_item: vec![],
             coarse: vec![],
             passing: vec![],
+            sorted: vec![],
             near: vec![],
         }
     }
@@ -580,24 +583,30 @@ fn leaf_means(
         let [cx, cy, cz] = &scratch.cand;
         scratch.coarse.clear();
         coarse_distances(p, &scratch.cand, &mut scratch.coarse);
-        let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
         let passing = &mut scratch.passing;
-        passing.clear();
-        // As (f32 squared distance bits, index) in one integer: non-negative floats order
-        // like their bits, so integer order is distance order.
-        for_each_within(&scratch.coarse, coarse_bound2, |j, d2| {
-            passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
+        // Far fewer candidates are usually within a little more than the previous point's
+        // neighbourhood radius than within `bound`: try that first, and keep it when it holds
+        // query_len positions.
+        let guess2 = previous
+            .map(|(_, d)| margin(d * GUESS).powi(2))
+            .filter(|&guess2| guess2 < bound2);
+        let holds = guess2.is_some_and(|guess2| {
+            collect_sorted(&scratch.coarse, guess2, passing, &mut scratch.sorted);
+            passing
+                .get(query_len.get() - 1)
+                .is_some_and(|&kth| coarse_upper(kth) <= guess2 as f32)
         });
+        if !holds {
+            collect_sorted(&scratch.coarse, bound2, passing, &mut scratch.sorted);
+        }
         debug_assert!(passing.len() >= query_len.get());
-        // Ascending f32 distances (a short integer sort).
-        passing.sort_unstable();
         // f32 distances are within a few 1e-7 (relative) of the exact ones, so every exact
         // query_len-nearest candidate has an f32 squared distance within 1e-5 of the f32
         // query_len-th: those (usually none) after the f32 nearest get exact distances too.
-        let kth = passing[query_len.get() - 1];
-        let exact_bound2 = f32::from_bits((kth >> 32) as u32) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-        let exact_bound_key = (u64::from(exact_bound2.to_bits()) << 32) | u64::from(u32::MAX);
-        let chosen = passing.partition_point(|&key| key <= exact_bound_key);
+        let exact_bound2 =
+            coarse_upper(passing[query_len.get() - 1]) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+        let exact_bound = order_bits(exact_bound2.to_bits());
+        let chosen = passing.partition_point(|&key| order_bits((key >> 32) as u32) <= exact_bound);
         let near = &mut scratch.near;
         near.clear();
         for &key in &passing[..chosen] {
@@ -612,6 +621,67 @@ fn leaf_means(
         previous = Some((p, near[query_len.get() - 1].0));
         *mean = mean_of_nearest(near, start + offset, &run.unique.multiplicity, run.k);
     }
+}
+
+/// The try-first neighbourhood radius of a point, relative to its predecessor's: on the peers'
+/// cloud 1.25 holds query_len positions for 93% of the points that try it.
+const GUESS: f64 = 1.25;
+
+/// Candidates are sorted by their f32 squared distance without its lowest bits (a relative
+/// precision of 2^-17), which leaves room for a 6-bit index in a 32-bit sort key.
+const ORDER_LOW_BITS: u32 = 6;
+
+/// The bits of an f32 squared distance that the candidates are sorted by.
+fn order_bits(bits: u32) -> u32 {
+    bits >> ORDER_LOW_BITS
+}
+
+/// The largest f32 squared distance that a candidate sorted like `key` can have.
+fn coarse_upper(key: u64) -> f32 {
+    f32::from_bits(((key >> 32) as u32) | ((1 << ORDER_LOW_BITS) - 1))
+}
+
+/// `passing`: (f32 squared distance bits, index) of the candidates whose f32 squared distance
+/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`.
+fn collect_sorted(coarse: &[f32], bound2: f64, passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
+    let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
+    passing.clear();
+    for_each_within(coarse, coarse_bound2, |j, d2| {
+        passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
+    });
+    match passing.len() {
+        0..=32 => rank_sort::<32>(passing, sorted),
+        33..=64 => rank_sort::<64>(passing, sorted),
+        // Integer order refines `order_bits` order.
+        _ => passing.sort_unstable(),
+    }
+}
+
+/// Sorts up to `N` (at most 64) keys by `order_bits`, by counting for each key the keys below
+/// it: no branches to mispredict, and vectorised, where a comparison sort of some 30 keys
+/// spends most of its time on mispredicted branches.
+fn rank_sort<const N: usize>(passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
+    let n = passing.len();
+    debug_assert!(n <= N && N <= 1 << ORDER_LOW_BITS);
+    // Distinct keys (the low bits are the index), below i32::MAX since non-negative floats
+    // have bit 31 clear; padded with i32::MAX. Arrays on the stack, so that the counts stay
+    // in registers.
+    let mut keys = [i32::MAX; N];
+    for (i, (slot, &key)) in keys.iter_mut().zip(passing.iter()).enumerate() {
+        *slot = ((order_bits((key >> 32) as u32) << ORDER_LOW_BITS) | i as u32) as i32;
+    }
+    let mut rank = [0i32; N];
+    for &below in &keys[..n] {
+        for (rank, &key) in rank.iter_mut().zip(&keys) {
+            *rank += i32::from(below < key);
+        }
+    }
+    sorted.clear();
+    sorted.resize(n, 0);
+    for (&key, &rank) in passing.iter().zip(&rank) {
+        sorted[rank as usize] = key;
+    }
+    std::mem::swap(passing, sorted);
 }
 
 /// Mean distance from position `u` to its `k` nearest neighbours, given the distances to the
