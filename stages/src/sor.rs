@@ -591,21 +591,19 @@ fn leaf_means(
             .map(|(_, d)| margin(d * GUESS).powi(2))
             .filter(|&guess2| guess2 < bound2);
         let holds = guess2.is_some_and(|guess2| {
-            collect_sorted(&scratch.coarse, guess2, passing, &mut scratch.sorted);
+            collect_sorted(&scratch.coarse, guess2, query_len, passing, &mut scratch.sorted);
             passing
                 .get(query_len.get() - 1)
                 .is_some_and(|&kth| coarse_upper(kth) <= guess2 as f32)
         });
         if !holds {
-            collect_sorted(&scratch.coarse, bound2, passing, &mut scratch.sorted);
+            collect_sorted(&scratch.coarse, bound2, query_len, passing, &mut scratch.sorted);
         }
         debug_assert!(passing.len() >= query_len.get());
         // f32 distances are within a few 1e-7 (relative) of the exact ones, so every exact
         // query_len-nearest candidate has an f32 squared distance within 1e-5 of the f32
         // query_len-th: those (usually none) after the f32 nearest get exact distances too.
-        let exact_bound2 =
-            coarse_upper(passing[query_len.get() - 1]) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-        let exact_bound = order_bits(exact_bound2.to_bits());
+        let exact_bound = order_bits(exact_window(passing[query_len.get() - 1]).to_bits());
         let chosen = passing.partition_point(|&key| order_bits((key >> 32) as u32) <= exact_bound);
         let near = &mut scratch.near;
         near.clear();
@@ -642,19 +640,47 @@ fn coarse_upper(key: u64) -> f32 {
 }
 
 /// `passing`: (f32 squared distance bits, index) of the candidates whose f32 squared distance
-/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`.
-fn collect_sorted(coarse: &[f32], bound2: f64, passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
+/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`; when more than 64
+/// pass, only the `query_len` nearest and those within `exact_window` of them.
+fn collect_sorted(
+    coarse: &[f32],
+    bound2: f64,
+    query_len: NonZeroUsize,
+    passing: &mut Vec<u64>,
+    sorted: &mut Vec<u64>,
+) {
     let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
     passing.clear();
     for_each_within(coarse, coarse_bound2, |j, d2| {
         passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
     });
+    if passing.len() > 64 && passing.len() > query_len.get() {
+        // Many pass (sparse leaves): only the query_len nearest and those that f32 rounding
+        // could order among them (see `leaf_means`) are needed, so select them first.
+        let (_, &mut kth, rest) = passing.select_nth_unstable(query_len.get() - 1);
+        let window = order_bits(exact_window(kth).to_bits());
+        let mut kept = query_len.get();
+        for i in 0..rest.len() {
+            if order_bits((rest[i] >> 32) as u32) <= window {
+                rest.swap(kept - query_len.get(), i);
+                kept += 1;
+            }
+        }
+        passing.truncate(kept);
+    }
     match passing.len() {
         0..=32 => rank_sort::<32>(passing, sorted),
         33..=64 => rank_sort::<64>(passing, sorted),
         // Integer order refines `order_bits` order.
         _ => passing.sort_unstable(),
     }
+}
+
+/// Every exact query_len-nearest candidate has an f32 squared distance at most this, given
+/// the key of the f32 query_len-th: f32 distances are within a few 1e-7 (relative) of the
+/// exact ones.
+fn exact_window(kth: u64) -> f32 {
+    coarse_upper(kth) * (1.0 + 1e-5) + f32::MIN_POSITIVE
 }
 
 /// Sorts up to `N` (at most 64) keys by `order_bits`, by counting for each key the keys below
