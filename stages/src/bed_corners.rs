@@ -1295,12 +1295,8 @@ mod tests {
             (0.01 + 4.0 + (3000.0 * yaw).powi(2)).sqrt(),
             (0.01f64 + 0.25).sqrt(),
         ];
-        for axis in 0..3 {
-            assert!(
-                (m.sigma.a_mm[axis] - expect[axis]).abs() < 1e-9,
-                "{:?}",
-                m.sigma.a_mm
-            );
+        for (got, want) in m.sigma.a_mm.iter().zip(expect) {
+            assert!((got - want).abs() < 1e-9, "{:?}", m.sigma.a_mm);
         }
         assert!((m.sigma.omega_deg - (1e-8f64 + 4e-4).sqrt()).abs() < 1e-12);
         // The frame does not change sizes.

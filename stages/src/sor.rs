@@ -591,13 +591,25 @@ fn leaf_means(
             .map(|(_, d)| margin(d * GUESS).powi(2))
             .filter(|&guess2| guess2 < bound2);
         let holds = guess2.is_some_and(|guess2| {
-            collect_sorted(&scratch.coarse, guess2, query_len, passing, &mut scratch.sorted);
+            collect_sorted(
+                &scratch.coarse,
+                guess2,
+                query_len,
+                passing,
+                &mut scratch.sorted,
+            );
             passing
                 .get(query_len.get() - 1)
                 .is_some_and(|&kth| coarse_upper(kth) <= guess2 as f32)
         });
         if !holds {
-            collect_sorted(&scratch.coarse, bound2, query_len, passing, &mut scratch.sorted);
+            collect_sorted(
+                &scratch.coarse,
+                bound2,
+                query_len,
+                passing,
+                &mut scratch.sorted,
+            );
         }
         debug_assert!(passing.len() >= query_len.get());
         // f32 distances are within a few 1e-7 (relative) of the exact ones, so every exact
