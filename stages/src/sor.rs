@@ -43,10 +43,12 @@
 //! wider than its cell (sparse regions) makes its own query. So the tree is descended at most
 //! about once per 100 points instead of once per point. Each point then picks its neighbours
 //! among its leaf's candidates by brute force: f32 distances to all of them and comparison
-//! masks (vectorised), a short sort of those within a triangle-inequality bound (about twice
-//! the k + 1 needed), and exact
-//! f64 distances only for the k + 1 nearest in f32 and the few others that f32 rounding could
-//! reorder.
+//! masks (vectorised) keep those within 1.25 times the previous point's neighbourhood radius
+//! (about 1.3 times the k + 1 needed) or, when fewer than k + 1 are, within a
+//! triangle-inequality bound (about twice). Those are sorted by counting for each how many are
+//! below it (branch-free; a comparison sort of some 30 keys spends most of its time on
+//! mispredicted branches), and exact f64 distances are computed only for the k + 1 nearest in
+//! f32 and the few others that f32 rounding could reorder.
 
 use std::num::NonZeroUsize;
 
