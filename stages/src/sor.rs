@@ -635,8 +635,9 @@ fn leaf_means(
     }
 }
 
-/// The try-first neighbourhood radius of a point, relative to its predecessor's: on the peers'
-/// cloud 1.25 holds query_len positions for 93% of the points that try it.
+/// The try-first neighbourhood radius of a point, relative to its predecessor's. On the peers'
+/// cloud, 1.2 times held k + 1 positions for 93% of the points and 1.3 times for 97.5%; a
+/// larger factor lets more candidates through the prefilter.
 const GUESS: f64 = 1.25;
 
 /// Candidates are sorted by their f32 squared distance without its lowest bits (a relative
