@@ -955,6 +955,50 @@ mod tests {
     }
 
     #[test]
+    fn the_counting_sort_and_the_selection_keep_what_the_exact_window_needs() {
+        let mut rng = SplitMix(7);
+        let query_len = NonZeroUsize::new(17).unwrap();
+        let mut sorted = vec![];
+        for n in [1usize, 17, 31, 32, 33, 64, 65, 200] {
+            // Few distinct distances, so that many keys tie in their order bits.
+            let coarse: Vec<f32> = (0..n)
+                .map(|_| 1.0 + (rng.next() % 8) as f32 * 1e-3)
+                .collect();
+            let mut passing = vec![];
+            collect_sorted(&coarse, 2.0, query_len, &mut passing, &mut sorted);
+            let order = |key: &u64| order_bits((key >> 32) as u32);
+            assert!(
+                passing.windows(2).all(|w| order(&w[0]) <= order(&w[1])),
+                "n {n}"
+            );
+            let mut indices: Vec<usize> = passing
+                .iter()
+                .map(|&k| (k & 0xffff_ffff) as usize)
+                .collect();
+            indices.sort_unstable();
+            indices.dedup();
+            assert_eq!(indices.len(), passing.len(), "n {n}: no key twice");
+            // Everything within the exact window of the query_len-th is kept.
+            let mut all: Vec<f32> = coarse.clone();
+            all.sort_by(f32::total_cmp);
+            let kth = all[(query_len.get() - 1).min(n - 1)];
+            let kept = |limit: f32| coarse.iter().filter(|&&d| d <= limit).count();
+            if n > query_len.get() {
+                let window = exact_window(passing[query_len.get() - 1]);
+                assert!(window >= kth, "n {n}");
+                assert!(passing.len() >= kept(kth), "n {n}");
+                let within = passing
+                    .iter()
+                    .filter(|&&k| f32::from_bits((k >> 32) as u32) <= window)
+                    .count();
+                assert_eq!(within, kept(window), "n {n}");
+            } else {
+                assert_eq!(passing.len(), n, "n {n}");
+            }
+        }
+    }
+
+    #[test]
     fn equals_brute_force_on_random_clouds() {
         for (seed, n, k, ratio) in [
             (1u64, 600, 8, 1.0),
