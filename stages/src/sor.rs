@@ -655,7 +655,7 @@ fn coarse_upper(key: u64) -> f32 {
 }
 
 /// `passing`: (f32 squared distance bits, index) of the candidates whose f32 squared distance
-/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`; when more than 64
+/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`; when more than `RANK_SORT_MAX`
 /// pass, only the `query_len` nearest and those within `exact_window` of them.
 fn collect_sorted(
     coarse: &[f32],
@@ -669,7 +669,7 @@ fn collect_sorted(
     for_each_within(coarse, coarse_bound2, |j, d2| {
         passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
     });
-    if passing.len() > 64 && passing.len() > query_len.get() {
+    if passing.len() > RANK_SORT_MAX && passing.len() > query_len.get() {
         // Many pass (sparse leaves): only the query_len nearest and those that f32 rounding
         // could order among them (see `leaf_means`) are needed, so select them first.
         let (_, &mut kth, rest) = passing.select_nth_unstable(query_len.get() - 1);
@@ -683,11 +683,11 @@ fn collect_sorted(
         }
         passing.truncate(kept);
     }
-    match passing.len() {
-        0..=32 => rank_sort::<32>(passing, sorted),
-        33..=64 => rank_sort::<64>(passing, sorted),
+    if passing.len() <= RANK_SORT_MAX {
+        rank_sort(passing, sorted);
+    } else {
         // Integer order refines `order_bits` order.
-        _ => passing.sort_unstable(),
+        passing.sort_unstable();
     }
 }
 
@@ -698,29 +698,35 @@ fn exact_window(kth: u64) -> f32 {
     coarse_upper(kth) * (1.0 + 1e-5) + f32::MIN_POSITIVE
 }
 
-/// Sorts up to `N` (at most 64) keys by `order_bits`, by counting for each key the keys below
+/// The most keys `rank_sort` sorts: their indices fit in the `ORDER_LOW_BITS`.
+const RANK_SORT_MAX: usize = 1 << ORDER_LOW_BITS;
+
+/// Sorts up to `RANK_SORT_MAX` keys by `order_bits`, by counting for each key the keys below
 /// it: no branches to mispredict, and vectorised, where a comparison sort of some 30 keys
 /// spends most of its time on mispredicted branches.
-fn rank_sort<const N: usize>(passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
+fn rank_sort(passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
     let n = passing.len();
-    debug_assert!(n <= N && N <= 1 << ORDER_LOW_BITS);
+    debug_assert!(n <= RANK_SORT_MAX);
     // Distinct keys (the low bits are the index), below i32::MAX since non-negative floats
-    // have bit 31 clear; padded with i32::MAX. Arrays on the stack, so that the counts stay
-    // in registers.
-    let mut keys = [i32::MAX; N];
+    // have bit 31 clear; padded with i32::MAX.
+    let mut keys = [i32::MAX; RANK_SORT_MAX];
     for (i, (slot, &key)) in keys.iter_mut().zip(passing.iter()).enumerate() {
         *slot = ((order_bits((key >> 32) as u32) << ORDER_LOW_BITS) | i as u32) as i32;
     }
-    let mut rank = [0i32; N];
-    for &below in &keys[..n] {
-        for (rank, &key) in rank.iter_mut().zip(&keys) {
-            *rank += i32::from(below < key);
-        }
-    }
     sorted.clear();
     sorted.resize(n, 0);
-    for (&key, &rank) in passing.iter().zip(&rank) {
-        sorted[rank as usize] = key;
+    // Eight keys at a time against all: their eight counts fit in two vector registers.
+    for (block, block_keys) in keys.chunks_exact(8).enumerate().take(n.div_ceil(8)) {
+        let block_keys: &[i32; 8] = block_keys.try_into().expect("chunks of 8");
+        let mut rank = [0i32; 8];
+        for &below in &keys[..n] {
+            for (rank, &key) in rank.iter_mut().zip(block_keys) {
+                *rank += i32::from(below < key);
+            }
+        }
+        for (&key, &rank) in passing[block * 8..].iter().zip(&rank) {
+            sorted[rank as usize] = key;
+        }
     }
     std::mem::swap(passing, sorted);
 }
