@@ -655,8 +655,8 @@ fn coarse_upper(key: u64) -> f32 {
 }
 
 /// `passing`: (f32 squared distance bits, index) of the candidates whose f32 squared distance
-/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`; when more than `RANK_SORT_MAX`
-/// pass, only the `query_len` nearest and those within `exact_window` of them.
+/// (`coarse`) is at most `bound2` (plus a margin), ascending in `order_bits`; when more than
+/// `RANK_SORT_MAX` pass, only the `query_len` nearest and those within `exact_window` of them.
 fn collect_sorted(
     coarse: &[f32],
     bound2: f64,
