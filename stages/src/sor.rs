@@ -48,9 +48,15 @@
 //! triangle-inequality bound (about twice). Those are sorted by counting for each how many are
 //! below it (branch-free; a comparison sort of some 30 keys spends most of its time on
 //! mispredicted branches), and exact f64 distances are computed only for the k + 1 nearest in
-//! f32 and the few others that f32 rounding could reorder.
+//! f32 and the few others that f32 rounding could reorder. On CPUs with AVX-512 (detected at
+//! run time; `BEDSCAN_NO_AVX512=1` turns it off) the selection of up to 32 keys runs in
+//! `sor/avx512.rs`: 16 distances per instruction, the kept ones compressed into place and
+//! sorted by a bitonic network, with the same result.
 
 use std::num::NonZeroUsize;
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 use bedscan_pipeline::data::{Need, PortType};
 use bedscan_pipeline::{
@@ -247,6 +253,8 @@ struct Run<'a> {
     /// has fewer positions).
     query_len: NonZeroUsize,
     k: usize,
+    /// Whether the per-point selection runs with AVX-512 (detected at run time).
+    avx512: bool,
 }
 
 /// Reusable buffers of one worker.
@@ -582,10 +590,7 @@ fn leaf_means(
         let bound2 = margin(bound).powi(2);
         // f32 distances first (vectorised); their relative error is far below the margin
         // of the f32 bound, and the candidates that pass get the exact f64 distance.
-        let [cx, cy, cz] = &scratch.cand;
-        scratch.coarse.clear();
-        coarse_distances(p, &scratch.cand, &mut scratch.coarse);
-        let passing = &mut scratch.passing;
+        let mut coarse_done = false;
         // Far fewer candidates are usually within a little more than the previous point's
         // neighbourhood radius than within `bound`: try that first, and keep it when it holds
         // query_len positions.
@@ -593,26 +598,17 @@ fn leaf_means(
             .map(|(_, d)| margin(d * GUESS).powi(2))
             .filter(|&guess2| guess2 < bound2);
         let holds = guess2.is_some_and(|guess2| {
-            collect_sorted(
-                &scratch.coarse,
-                guess2,
-                query_len,
-                passing,
-                &mut scratch.sorted,
-            );
-            passing
+            select(run, p, guess2, scratch, &mut coarse_done);
+            scratch
+                .passing
                 .get(query_len.get() - 1)
                 .is_some_and(|&kth| coarse_upper(kth) <= guess2 as f32)
         });
         if !holds {
-            collect_sorted(
-                &scratch.coarse,
-                bound2,
-                query_len,
-                passing,
-                &mut scratch.sorted,
-            );
+            select(run, p, bound2, scratch, &mut coarse_done);
         }
+        let [cx, cy, cz] = &scratch.cand;
+        let passing = &scratch.passing;
         debug_assert!(passing.len() >= query_len.get());
         // f32 distances are within a few 1e-7 (relative) of the exact ones, so every exact
         // query_len-nearest candidate has an f32 squared distance within 1e-5 of the f32
@@ -659,12 +655,11 @@ fn coarse_upper(key: u64) -> f32 {
 /// `RANK_SORT_MAX` pass, only the `query_len` nearest and those within `exact_window` of them.
 fn collect_sorted(
     coarse: &[f32],
-    bound2: f64,
+    coarse_bound2: f32,
     query_len: NonZeroUsize,
     passing: &mut Vec<u64>,
     sorted: &mut Vec<u64>,
 ) {
-    let coarse_bound2 = (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE;
     passing.clear();
     for_each_within(coarse, coarse_bound2, |j, d2| {
         passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
@@ -688,6 +683,52 @@ fn collect_sorted(
     } else {
         // Integer order refines `order_bits` order.
         passing.sort_unstable();
+    }
+}
+
+/// The f32 threshold that keeps every candidate whose exact squared distance is within
+/// `bound2` (f32 distances are within a few 1e-7, relative, of the exact ones).
+fn coarse_threshold(bound2: f64) -> f32 {
+    (bound2 * (1.0 + 1e-4)) as f32 + f32::MIN_POSITIVE
+}
+
+/// `scratch.passing`: the candidates of the current leaf within `bound2` of `p`, as
+/// `collect_sorted` gives them; with AVX-512 where it is there and at most 32 pass, else with
+/// the portable code (computing `scratch.coarse` unless `coarse_done`).
+fn select(run: &Run, p: &[f32; 3], bound2: f64, scratch: &mut Scratch, coarse_done: &mut bool) {
+    let threshold = coarse_threshold(bound2);
+    #[cfg(target_arch = "x86_64")]
+    if run.avx512 {
+        let [x, y, z] = &scratch.cand;
+        // SAFETY: `run.avx512` is set only where the CPU has AVX-512F.
+        if unsafe { avx512::collect_sorted(p, [x, y, z], threshold, &mut scratch.passing) } {
+            return;
+        }
+    }
+    if !*coarse_done {
+        scratch.coarse.clear();
+        coarse_distances(p, &scratch.cand, &mut scratch.coarse);
+        *coarse_done = true;
+    }
+    collect_sorted(
+        &scratch.coarse,
+        threshold,
+        run.query_len,
+        &mut scratch.passing,
+        &mut scratch.sorted,
+    );
+}
+
+/// Whether the per-point selection can use AVX-512 on this CPU (`BEDSCAN_NO_AVX512` set turns
+/// it off, to compare the two).
+fn avx512_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::env::var_os("BEDSCAN_NO_AVX512").is_none() && avx512::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -762,6 +803,15 @@ pub fn mean_neighbour_distances(
     cloud: &PointCloud,
     k: usize,
 ) -> Result<(Vec<f64>, usize), StageError> {
+    neighbour_distances(cloud, k, avx512_available())
+}
+
+/// [`mean_neighbour_distances`], with or without the AVX-512 selection (the same result).
+fn neighbour_distances(
+    cloud: &PointCloud,
+    k: usize,
+    avx512: bool,
+) -> Result<(Vec<f64>, usize), StageError> {
     if k == 0 {
         return Err(StageError::param("k", "must be at least 1"));
     }
@@ -782,6 +832,7 @@ pub fn mean_neighbour_distances(
         unique: &unique,
         query_len,
         k,
+        avx512,
     };
     let mut groups = Vec::with_capacity(unique.points.len() / (MAX_GROUP / 4) + 1);
     octree_blocks(&unique.code, 0, 63, MAX_GROUP, &mut groups);
@@ -1032,6 +1083,9 @@ mod tests {
             );
             assert_eq!(got.inlier, want_keep, "seed {seed}");
             assert!(got.inliers() < n, "seed {seed}: some outliers");
+            // The portable selection too, where the default is AVX-512.
+            let (portable, _) = neighbour_distances(&cloud_of(&pts), k, false).unwrap();
+            assert_eq!(portable, want_mean, "seed {seed}: portable selection");
         }
     }
 
