@@ -199,26 +199,35 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
     keys.par_chunk_by_mut(|a, b| a.0 == b.0)
         .filter(|run| run.len() > 1)
         .for_each(|run| run.sort_unstable_by_key(|&(_, i)| bits_of(i)));
-    let mut points = Vec::with_capacity(n);
-    let mut codes = Vec::with_capacity(n);
-    let mut multiplicity: Vec<u32> = Vec::with_capacity(n);
-    let mut of_point = vec![0u32; n];
-    let mut prev: Option<(u64, [u32; 3])> = None;
-    for &(code, i) in &keys {
-        let b = bits_of(i);
-        if prev != Some((code, b)) {
-            points.push([
-                f32::from_bits(b[0]),
-                f32::from_bits(b[1]),
-                f32::from_bits(b[2]),
-            ]);
-            codes.push(code);
-            multiplicity.push(0);
-            prev = Some((code, b));
+    // The sorted slots where a new position starts, then one entry per position (in
+    // parallel: on one thread this took some 14 ms of the 1,000,000-point SOR).
+    let starts_here = |s: usize| {
+        s == 0 || keys[s].0 != keys[s - 1].0 || bits_of(keys[s].1) != bits_of(keys[s - 1].1)
+    };
+    let starts: Vec<usize> = (0..n).into_par_iter().filter(|&s| starts_here(s)).collect();
+    let end_of = |u: usize| starts.get(u + 1).copied().unwrap_or(n);
+    let points: Vec<[f32; 3]> = starts
+        .par_iter()
+        .map(|&s| bits_of(keys[s].1).map(f32::from_bits))
+        .collect();
+    let codes: Vec<u64> = starts.par_iter().map(|&s| keys[s].0).collect();
+    let multiplicity: Vec<u32> = starts
+        .par_iter()
+        .enumerate()
+        .map(|(u, &s)| (end_of(u) - s) as u32)
+        .collect();
+    let of_point: Vec<std::sync::atomic::AtomicU32> = (0..n)
+        .map(|_| std::sync::atomic::AtomicU32::new(0))
+        .collect();
+    starts.par_iter().enumerate().for_each(|(u, &s)| {
+        for &(_, i) in &keys[s..end_of(u)] {
+            of_point[i as usize].store(u as u32, std::sync::atomic::Ordering::Relaxed);
         }
-        *multiplicity.last_mut().expect("pushed above") += 1;
-        of_point[i as usize] = (points.len() - 1) as u32;
-    }
+    });
+    let of_point = of_point
+        .into_par_iter()
+        .map(std::sync::atomic::AtomicU32::into_inner)
+        .collect();
     Ok(UniquePositions {
         points,
         code: codes,
