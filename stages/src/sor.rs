@@ -623,7 +623,12 @@ fn leaf_means(
         // query_len-nearest candidate has an f32 squared distance within 1e-5 of the f32
         // query_len-th: those (usually none) after the f32 nearest get exact distances too.
         let exact_bound = order_bits(exact_window(passing[query_len.get() - 1]).to_bits());
-        let chosen = passing.partition_point(|&key| order_bits((key >> 32) as u32) <= exact_bound);
+        // Usually none or one: a short forward scan, not a binary search.
+        let chosen = query_len.get()
+            + passing[query_len.get()..]
+                .iter()
+                .take_while(|&&key| order_bits((key >> 32) as u32) <= exact_bound)
+                .count();
         let near = &mut scratch.near;
         near.clear();
         for &key in &passing[..chosen] {
