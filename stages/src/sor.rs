@@ -510,17 +510,38 @@ fn group_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, o
         }
         // The positions of the group's answer within reach + 2 rho of the leaf's centre.
         let radius2 = margin(shape.reach + 2.0 * shape.rho).powi(2) as f32;
-        scratch.coarse.clear();
-        coarse_distances(&shape.centre, &scratch.shared, &mut scratch.coarse);
-        let (found, shared_item) = (&mut scratch.found, &scratch.shared_item);
-        found.clear();
-        for_each_within(&scratch.coarse, radius2, |j, d2| {
-            found.push((d2.to_bits(), shared_item[j]));
-        });
+        scratch.found.clear();
+        append_within(run, &shape.centre, radius2, scratch);
         leaf_means(run, (s, e), shape, scratch, out);
     }
     scratch.leaves = leaves;
     scratch.shapes = shapes;
+}
+
+/// Appends to `scratch.found` (f32 squared distance bits, position) of the group's shared
+/// answer within `radius2` of `centre`; with AVX-512 where it is there.
+fn append_within(run: &Run, centre: &[f32; 3], radius2: f32, scratch: &mut Scratch) {
+    let [x, y, z] = &scratch.shared;
+    #[cfg(target_arch = "x86_64")]
+    if run.avx512 {
+        // SAFETY: `run.avx512` is set only where the CPU has AVX-512F.
+        unsafe {
+            avx512::append_within(
+                centre,
+                [x, y, z],
+                &scratch.shared_item,
+                radius2,
+                &mut scratch.found,
+            )
+        };
+        return;
+    }
+    scratch.coarse.clear();
+    coarse_distances(centre, &scratch.shared, &mut scratch.coarse);
+    let (found, shared_item) = (&mut scratch.found, &scratch.shared_item);
+    for_each_within(&scratch.coarse, radius2, |j, d2| {
+        found.push((d2.to_bits(), shared_item[j]));
+    });
 }
 
 /// Mean neighbour distances of the positions `start..end` (a leaf) with its own tree query.

@@ -62,6 +62,84 @@ fn merge16(mut v: __m512i) -> __m512i {
     step(v, 1, max_lanes(16, 1))
 }
 
+/// f32 squared distances from `p` to the 16 candidates of `x, y, z` from `start` (fewer at the
+/// end: the lanes past it are masked off), computed as the portable code does; and the mask of
+/// the lanes that exist.
+///
+/// # Safety
+/// `start < x.len()`, and `y`, `z` at least as long as `x`.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn distances16(p: [__m512; 3], [x, y, z]: [&[f32]; 3], start: usize) -> (__m512, u16) {
+    let count = (x.len() - start).min(16);
+    let lanes: u16 = if count == 16 { u16::MAX } else { (1 << count) - 1 };
+    // SAFETY: the masked loads read only `count` lanes, all within the slices.
+    let (cx, cy, cz) = unsafe {
+        (
+            _mm512_maskz_loadu_ps(lanes, x.as_ptr().add(start)),
+            _mm512_maskz_loadu_ps(lanes, y.as_ptr().add(start)),
+            _mm512_maskz_loadu_ps(lanes, z.as_ptr().add(start)),
+        )
+    };
+    let (dx, dy, dz) = (
+        _mm512_sub_ps(p[0], cx),
+        _mm512_sub_ps(p[1], cy),
+        _mm512_sub_ps(p[2], cz),
+    );
+    // The portable path's expression and order: (dx dx + dy dy) + dz dz, no fused ops.
+    let d2 = _mm512_add_ps(
+        _mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)),
+        _mm512_mul_ps(dz, dz),
+    );
+    (d2, lanes)
+}
+
+/// Appends to `found` (f32 squared distance bits, item) of the points `x, y, z` (with their
+/// `items`) within `bound2` of `p`, in order: what `coarse_distances` then `for_each_within`
+/// give.
+///
+/// # Safety
+/// The CPU must have AVX-512F ([`available`]).
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn append_within(
+    p: &[f32; 3],
+    [x, y, z]: [&[f32]; 3],
+    items: &[u32],
+    bound2: f32,
+    found: &mut Vec<(u32, u32)>,
+) {
+    assert!(y.len() == x.len() && z.len() == x.len() && items.len() == x.len());
+    let centre = [
+        _mm512_set1_ps(p[0]),
+        _mm512_set1_ps(p[1]),
+        _mm512_set1_ps(p[2]),
+    ];
+    let limit = _mm512_set1_ps(bound2);
+    let mut start = 0;
+    while start < x.len() {
+        // SAFETY: start < x.len(), the slices are as long.
+        let (d2, lanes) = unsafe { distances16(centre, [x, y, z], start) };
+        let within = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(d2, limit) & lanes;
+        if within != 0 {
+            let mut bits = [0i32; 16];
+            // SAFETY: 16 lanes into an array of 16.
+            unsafe {
+                _mm512_storeu_epi32(
+                    bits.as_mut_ptr(),
+                    _mm512_maskz_compress_epi32(within, _mm512_castps_si512(d2)),
+                )
+            };
+            let mut mask = within;
+            for &b in &bits[..within.count_ones() as usize] {
+                let lane = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                found.push((b as u32, items[start + lane]));
+            }
+        }
+        start += 16;
+    }
+}
+
 /// Keys within `bound2` (f32 squared distance bits and index, as `collect_sorted` makes them)
 /// of `p` among the candidates `x, y, z`, sorted by their order bits, into `passing`; `false`
 /// (and `passing` unspecified) when more than [`MAX_KEYS`] pass.
@@ -81,39 +159,17 @@ pub(super) unsafe fn collect_sorted(
     let mut bits = [0i32; MAX_KEYS + 16];
     let mut index = [0i32; MAX_KEYS + 16];
     let mut kept = 0usize;
-    let (px, py, pz) = (
+    let centre = [
         _mm512_set1_ps(p[0]),
         _mm512_set1_ps(p[1]),
         _mm512_set1_ps(p[2]),
-    );
+    ];
     let limit = _mm512_set1_ps(bound2);
     let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     let mut start = 0;
     while start < len {
-        let count = (len - start).min(16);
-        let tail: u16 = if count == 16 {
-            u16::MAX
-        } else {
-            (1 << count) - 1
-        };
-        // SAFETY: the masked loads read only `count` lanes, all within the slices.
-        let (cx, cy, cz) = unsafe {
-            (
-                _mm512_maskz_loadu_ps(tail, x.as_ptr().add(start)),
-                _mm512_maskz_loadu_ps(tail, y.as_ptr().add(start)),
-                _mm512_maskz_loadu_ps(tail, z.as_ptr().add(start)),
-            )
-        };
-        let (dx, dy, dz) = (
-            _mm512_sub_ps(px, cx),
-            _mm512_sub_ps(py, cy),
-            _mm512_sub_ps(pz, cz),
-        );
-        // The portable path's expression and order: (dx dx + dy dy) + dz dz, no fused ops.
-        let d2 = _mm512_add_ps(
-            _mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)),
-            _mm512_mul_ps(dz, dz),
-        );
+        // SAFETY: start < len, the slices are as long.
+        let (d2, tail) = unsafe { distances16(centre, [x, y, z], start) };
         let within = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(d2, limit) & tail;
         let n = within.count_ones() as usize;
         if kept + n > MAX_KEYS {
