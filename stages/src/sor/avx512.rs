@@ -72,7 +72,11 @@ fn merge16(mut v: __m512i) -> __m512i {
 #[target_feature(enable = "avx512f")]
 unsafe fn distances16(p: [__m512; 3], [x, y, z]: [&[f32]; 3], start: usize) -> (__m512, u16) {
     let count = (x.len() - start).min(16);
-    let lanes: u16 = if count == 16 { u16::MAX } else { (1 << count) - 1 };
+    let lanes: u16 = if count == 16 {
+        u16::MAX
+    } else {
+        (1 << count) - 1
+    };
     // SAFETY: the masked loads read only `count` lanes, all within the slices.
     let (cx, cy, cz) = unsafe {
         (
@@ -237,6 +241,44 @@ pub(super) unsafe fn collect_sorted(
 mod tests {
     use super::*;
     use std::num::NonZeroUsize;
+
+    #[test]
+    fn cuts_the_same_candidates_as_the_portable_code() {
+        if !available() {
+            eprintln!("no AVX-512 on this CPU: nothing to compare");
+            return;
+        }
+        let mut state = 5u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let (mut coarse, mut want, mut got) = (vec![], vec![], vec![]);
+        for case in 0..500 {
+            let len = case % 300;
+            let mut axis = || {
+                (0..len)
+                    .map(|_| (next() * 8.0).round() * 0.25)
+                    .collect::<Vec<f32>>()
+            };
+            let (x, y, z) = (axis(), axis(), axis());
+            let items: Vec<u32> = (0..len as u32).map(|i| i * 7 + 3).collect();
+            let p = [next() * 2.0, next() * 2.0, next() * 2.0];
+            let bound2 = next() * 6.0;
+            coarse.clear();
+            super::super::coarse_distances(&p, &[x.clone(), y.clone(), z.clone()], &mut coarse);
+            want.clear();
+            super::super::for_each_within(&coarse, bound2, |j, d2| {
+                want.push((d2.to_bits(), items[j]))
+            });
+            got.clear();
+            // SAFETY: checked above.
+            unsafe { append_within(&p, [&x, &y, &z], &items, bound2, &mut got) };
+            assert_eq!(got, want, "case {case}");
+        }
+    }
 
     #[test]
     fn equals_the_portable_selection() {
