@@ -275,8 +275,8 @@ struct Scratch {
     /// The group's radius query answer: coordinates (structure of arrays) and positions.
     shared: [Vec<f32>; 3],
     shared_item: Vec<u32>,
-    /// Squared distances from the centre of the current leaf to some positions.
-    own: Vec<f64>,
+    /// Squared distances (their bits) from the centre of the current leaf to some positions.
+    own: Vec<u64>,
     /// (f32 squared distance bits, position) of the positions near the current leaf.
     found: Vec<(u32, u32)>,
     /// Candidate coordinates of the current leaf (structure of arrays) and positions.
@@ -406,11 +406,10 @@ struct Shape {
     reach: f64,
 }
 
-/// The `query_len`-th smallest of `values` (squared distances, none NaN).
-fn kth_smallest(values: &mut [f64], query_len: NonZeroUsize) -> f64 {
-    *values
-        .select_nth_unstable_by(query_len.get() - 1, f64::total_cmp)
-        .1
+/// The `query_len`-th smallest of `values` (the bits of squared distances: non-negative
+/// floats order like their bits, and integers select faster than a float comparison).
+fn kth_smallest(values: &mut [u64], query_len: NonZeroUsize) -> f64 {
+    f64::from_bits(*values.select_nth_unstable(query_len.get() - 1).1)
 }
 
 /// The shape of the leaf `block`. `reach` is the distance from `c` to its `query_len`-th
@@ -424,7 +423,7 @@ fn leaf_shape(run: &Run, block: &[[f32; 3]], around: &[[f32; 3]], scratch: &mut 
         .find(|from| from.len() >= run.query_len.get());
     let reach2 = if let Some(from) = enough {
         own.clear();
-        own.extend(from.iter().map(|p| squared_distance(&centre, p)));
+        own.extend(from.iter().map(|p| squared_distance(&centre, p).to_bits()));
         kth_smallest(own, run.query_len)
     } else {
         let found = run
