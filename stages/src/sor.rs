@@ -263,6 +263,7 @@ struct Run<'a> {
     query_len: NonZeroUsize,
     k: usize,
     /// Whether the per-point selection runs with AVX-512 (detected at run time).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     avx512: bool,
 }
 
