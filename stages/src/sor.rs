@@ -54,6 +54,7 @@
 //! sorted by a bitonic network, with the same result.
 
 use std::num::NonZeroUsize;
+use std::sync::atomic::{AtomicU32, Ordering};
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
@@ -216,17 +217,15 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
         .enumerate()
         .map(|(u, &s)| (end_of(u) - s) as u32)
         .collect();
-    let of_point: Vec<std::sync::atomic::AtomicU32> = (0..n)
-        .map(|_| std::sync::atomic::AtomicU32::new(0))
-        .collect();
+    let of_point: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(0)).collect();
     starts.par_iter().enumerate().for_each(|(u, &s)| {
         for &(_, i) in &keys[s..end_of(u)] {
-            of_point[i as usize].store(u as u32, std::sync::atomic::Ordering::Relaxed);
+            of_point[i as usize].store(u as u32, Ordering::Relaxed);
         }
     });
     let of_point = of_point
         .into_par_iter()
-        .map(std::sync::atomic::AtomicU32::into_inner)
+        .map(AtomicU32::into_inner)
         .collect();
     Ok(UniquePositions {
         points,
@@ -648,12 +647,12 @@ fn leaf_means(
         let chosen = query_len.get()
             + passing[query_len.get()..]
                 .iter()
-                .take_while(|&&key| order_bits((key >> 32) as u32) <= exact_bound)
+                .take_while(|&&key| order_bits(key_bits(key)) <= exact_bound)
                 .count();
         let near = &mut scratch.near;
         near.clear();
         for &key in &passing[..chosen] {
-            let j = (key & u64::from(u32::MAX)) as usize;
+            let j = key_index(key);
             // The square root here, where the points are independent, rather than in the
             // summation, whose dependency chain would wait for each one.
             let exact = distance(p, &[cx[j], cy[j], cz[j]]);
@@ -675,14 +674,33 @@ const GUESS: f64 = 1.25;
 /// precision of 2^-17), which leaves room for a 6-bit index in a 32-bit sort key.
 const ORDER_LOW_BITS: u32 = 6;
 
+/// The low bits that `order_bits` drops.
+const ORDER_LOW_MASK: u32 = (1 << ORDER_LOW_BITS) - 1;
+
 /// The bits of an f32 squared distance that the candidates are sorted by.
 fn order_bits(bits: u32) -> u32 {
     bits >> ORDER_LOW_BITS
 }
 
+/// A candidate as one integer: its f32 squared distance bits above its index. Non-negative
+/// floats order like their bits, so integer order is distance order.
+fn candidate_key(distance_bits: u32, index: usize) -> u64 {
+    (u64::from(distance_bits) << 32) | index as u64
+}
+
+/// The f32 squared distance bits of a `candidate_key`.
+fn key_bits(key: u64) -> u32 {
+    (key >> 32) as u32
+}
+
+/// The candidate index of a `candidate_key`.
+fn key_index(key: u64) -> usize {
+    (key & u64::from(u32::MAX)) as usize
+}
+
 /// The largest f32 squared distance that a candidate sorted like `key` can have.
 fn coarse_upper(key: u64) -> f32 {
-    f32::from_bits(((key >> 32) as u32) | ((1 << ORDER_LOW_BITS) - 1))
+    f32::from_bits(key_bits(key) | ORDER_LOW_MASK)
 }
 
 /// `passing`: (f32 squared distance bits, index) of the candidates whose f32 squared distance
@@ -697,7 +715,7 @@ fn collect_sorted(
 ) {
     passing.clear();
     for_each_within(coarse, coarse_bound2, |j, d2| {
-        passing.push((u64::from(d2.to_bits()) << 32) | j as u64);
+        passing.push(candidate_key(d2.to_bits(), j));
     });
     if passing.len() > RANK_SORT_MAX && passing.len() > query_len.get() {
         // Many pass (sparse leaves): only the query_len nearest and those that f32 rounding
@@ -706,7 +724,7 @@ fn collect_sorted(
         let window = order_bits(exact_window(kth).to_bits());
         let mut kept = query_len.get();
         for i in 0..rest.len() {
-            if order_bits((rest[i] >> 32) as u32) <= window {
+            if order_bits(key_bits(rest[i])) <= window {
                 rest.swap(kept - query_len.get(), i);
                 kept += 1;
             }
@@ -787,7 +805,7 @@ fn rank_sort(passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
     // have bit 31 clear; padded with i32::MAX.
     let mut keys = [i32::MAX; RANK_SORT_MAX];
     for (i, (slot, &key)) in keys.iter_mut().zip(passing.iter()).enumerate() {
-        *slot = ((order_bits((key >> 32) as u32) << ORDER_LOW_BITS) | i as u32) as i32;
+        *slot = ((key_bits(key) & !ORDER_LOW_MASK) | i as u32) as i32;
     }
     sorted.clear();
     sorted.resize(n, 0);
@@ -1058,15 +1076,12 @@ mod tests {
                 .collect();
             let mut passing = vec![];
             collect_sorted(&coarse, 2.0, query_len, &mut passing, &mut sorted);
-            let order = |key: &u64| order_bits((key >> 32) as u32);
+            let order = |key: &u64| order_bits(key_bits(*key));
             assert!(
                 passing.windows(2).all(|w| order(&w[0]) <= order(&w[1])),
                 "n {n}"
             );
-            let mut indices: Vec<usize> = passing
-                .iter()
-                .map(|&k| (k & 0xffff_ffff) as usize)
-                .collect();
+            let mut indices: Vec<usize> = passing.iter().map(|&k| key_index(k)).collect();
             indices.sort_unstable();
             indices.dedup();
             assert_eq!(indices.len(), passing.len(), "n {n}: no key twice");
@@ -1081,7 +1096,7 @@ mod tests {
                 assert!(passing.len() >= kept(kth), "n {n}");
                 let within = passing
                     .iter()
-                    .filter(|&&k| f32::from_bits((k >> 32) as u32) <= window)
+                    .filter(|&&k| f32::from_bits(key_bits(k)) <= window)
                     .count();
                 assert_eq!(within, kept(window), "n {n}");
             } else {

@@ -28,12 +28,39 @@ const fn max_lanes(k: usize, j: usize) -> u16 {
     mask
 }
 
+/// The lane numbers 0..16.
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn lane_numbers() -> __m512i {
+    _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
+}
+
+/// The mask of the first `count` lanes (all 16 for 16 or more).
+fn first_lanes(count: usize) -> u16 {
+    if count >= 16 {
+        u16::MAX
+    } else {
+        (1 << count) - 1
+    }
+}
+
+/// `p` in every lane, one vector per axis.
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn broadcast(p: &[f32; 3]) -> [__m512; 3] {
+    [
+        _mm512_set1_ps(p[0]),
+        _mm512_set1_ps(p[1]),
+        _mm512_set1_ps(p[2]),
+    ]
+}
+
 /// One compare-exchange step: each lane meets lane `^ j`; `max` lanes keep the larger.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn step(v: __m512i, j: i32, max: u16) -> __m512i {
-    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let partner = _mm512_permutexvar_epi32(_mm512_xor_si512(lanes, _mm512_set1_epi32(j)), v);
+    let partner =
+        _mm512_permutexvar_epi32(_mm512_xor_si512(lane_numbers(), _mm512_set1_epi32(j)), v);
     let low = _mm512_min_epi32(v, partner);
     let high = _mm512_max_epi32(v, partner);
     _mm512_mask_blend_epi32(max, low, high)
@@ -71,13 +98,8 @@ fn merge16(mut v: __m512i) -> __m512i {
 #[inline]
 #[target_feature(enable = "avx512f")]
 unsafe fn distances16(p: [__m512; 3], [x, y, z]: [&[f32]; 3], start: usize) -> (__m512, u16) {
-    let count = (x.len() - start).min(16);
-    let lanes: u16 = if count == 16 {
-        u16::MAX
-    } else {
-        (1 << count) - 1
-    };
-    // SAFETY: the masked loads read only `count` lanes, all within the slices.
+    let lanes = first_lanes(x.len() - start);
+    // SAFETY: the masked loads read only the lanes within the slices.
     let (cx, cy, cz) = unsafe {
         (
             _mm512_maskz_loadu_ps(lanes, x.as_ptr().add(start)),
@@ -113,11 +135,7 @@ pub(super) unsafe fn append_within(
     found: &mut Vec<(u32, u32)>,
 ) {
     assert!(y.len() == x.len() && z.len() == x.len() && items.len() == x.len());
-    let centre = [
-        _mm512_set1_ps(p[0]),
-        _mm512_set1_ps(p[1]),
-        _mm512_set1_ps(p[2]),
-    ];
+    let centre = broadcast(p);
     let limit = _mm512_set1_ps(bound2);
     let mut start = 0;
     while start < x.len() {
@@ -163,13 +181,9 @@ pub(super) unsafe fn collect_sorted(
     let mut bits = [0i32; MAX_KEYS + 16];
     let mut index = [0i32; MAX_KEYS + 16];
     let mut kept = 0usize;
-    let centre = [
-        _mm512_set1_ps(p[0]),
-        _mm512_set1_ps(p[1]),
-        _mm512_set1_ps(p[2]),
-    ];
+    let centre = broadcast(p);
     let limit = _mm512_set1_ps(bound2);
-    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let lanes = lane_numbers();
     let mut start = 0;
     while start < len {
         // SAFETY: start < len, the slices are as long.
@@ -193,21 +207,14 @@ pub(super) unsafe fn collect_sorted(
         start += 16;
     }
     // Sort keys: the order bits, then the position among the kept (distinct); i32::MAX pads.
-    let order_mask = _mm512_set1_epi32(!((1 << super::ORDER_LOW_BITS) - 1));
+    let order_mask = _mm512_set1_epi32(!super::ORDER_LOW_MASK as i32);
     let key = |from: usize| {
         // SAFETY: `from + 16 <= MAX_KEYS + 16`.
         let b = unsafe { _mm512_loadu_epi32(bits.as_ptr().add(from)) };
         let position = _mm512_add_epi32(lanes, _mm512_set1_epi32(from as i32));
-        let real: u16 = if kept >= from + 16 {
-            u16::MAX
-        } else if kept > from {
-            (1 << (kept - from)) - 1
-        } else {
-            0
-        };
         _mm512_mask_mov_epi32(
             _mm512_set1_epi32(i32::MAX),
-            real,
+            first_lanes(kept.saturating_sub(from)),
             _mm512_or_si512(_mm512_and_si512(b, order_mask), position),
         )
     };
@@ -231,8 +238,8 @@ pub(super) unsafe fn collect_sorted(
     }
     passing.clear();
     passing.extend(sorted[..kept].iter().map(|&key| {
-        let at = (key & ((1 << super::ORDER_LOW_BITS) - 1)) as usize;
-        (u64::from(bits[at] as u32) << 32) | u64::from(index[at] as u32)
+        let at = (key as u32 & super::ORDER_LOW_MASK) as usize;
+        super::candidate_key(bits[at] as u32, index[at] as usize)
     }));
     true
 }
@@ -242,31 +249,57 @@ mod tests {
     use super::*;
     use std::num::NonZeroUsize;
 
+    /// Candidates, a point and a bound, with coordinates on a coarse grid so that many
+    /// candidates are at equal distances (a seeded linear congruential generator).
+    struct TiedCases(u64);
+
+    struct Case {
+        x: Vec<f32>,
+        y: Vec<f32>,
+        z: Vec<f32>,
+        p: [f32; 3],
+        bound2: f32,
+    }
+
+    impl TiedCases {
+        fn unit(&mut self) -> f32 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (self.0 >> 40) as f32 / (1u64 << 24) as f32
+        }
+
+        fn next(&mut self, len: usize) -> Case {
+            let mut axis = || {
+                (0..len)
+                    .map(|_| (self.unit() * 8.0).round() * 0.25)
+                    .collect::<Vec<f32>>()
+            };
+            let (x, y, z) = (axis(), axis(), axis());
+            let p = [self.unit() * 2.0, self.unit() * 2.0, self.unit() * 2.0];
+            Case {
+                x,
+                y,
+                z,
+                p,
+                bound2: self.unit() * 6.0,
+            }
+        }
+    }
+
     #[test]
     fn cuts_the_same_candidates_as_the_portable_code() {
         if !available() {
             eprintln!("no AVX-512 on this CPU: nothing to compare");
             return;
         }
-        let mut state = 5u64;
-        let mut next = move || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut cases = TiedCases(5);
         let (mut coarse, mut want, mut got) = (vec![], vec![], vec![]);
         for case in 0..500 {
             let len = case % 300;
-            let mut axis = || {
-                (0..len)
-                    .map(|_| (next() * 8.0).round() * 0.25)
-                    .collect::<Vec<f32>>()
-            };
-            let (x, y, z) = (axis(), axis(), axis());
+            let Case { x, y, z, p, bound2 } = cases.next(len);
             let items: Vec<u32> = (0..len as u32).map(|i| i * 7 + 3).collect();
-            let p = [next() * 2.0, next() * 2.0, next() * 2.0];
-            let bound2 = next() * 6.0;
             coarse.clear();
             super::super::coarse_distances(&p, &[x.clone(), y.clone(), z.clone()], &mut coarse);
             want.clear();
@@ -286,28 +319,13 @@ mod tests {
             eprintln!("no AVX-512 on this CPU: nothing to compare");
             return;
         }
-        let mut state = 11u64;
-        let mut next = move || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut cases = TiedCases(11);
         let (mut portable, mut sorted, mut coarse) = (vec![], vec![], vec![]);
         let mut fast = vec![];
         let mut compared = [0usize; 3];
         for case in 0..3000 {
             // Up to 64, where the portable code keeps every passing candidate.
-            let len = 1 + case % 64;
-            // Coordinates on a coarse grid, so that many candidates are at equal distances.
-            let mut axis = || {
-                (0..len)
-                    .map(|_| (next() * 8.0).round() * 0.25)
-                    .collect::<Vec<f32>>()
-            };
-            let (x, y, z) = (axis(), axis(), axis());
-            let p = [next() * 2.0, next() * 2.0, next() * 2.0];
-            let bound2 = next() * 6.0;
+            let Case { x, y, z, p, bound2 } = cases.next(1 + case % 64);
             coarse.clear();
             super::super::coarse_distances(&p, &[x.clone(), y.clone(), z.clone()], &mut coarse);
             let query_len = NonZeroUsize::new(1).unwrap();
@@ -317,7 +335,8 @@ mod tests {
             assert_eq!(
                 done,
                 portable.len() <= MAX_KEYS,
-                "case {case}: len {len} portable {} fast {}",
+                "case {case}: {} candidates, portable {} fast {}",
+                x.len(),
                 portable.len(),
                 fast.len()
             );
