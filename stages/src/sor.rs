@@ -40,9 +40,12 @@
 //! set that holds the neighbours of every point of the leaf (see `leaf_means`). The leaves of
 //! one octree cell of at most 1024 positions share one radius query that holds all their
 //! candidate sets, each leaf picking its own out of the answer; a leaf whose neighbourhood is
-//! wider than its cell (sparse regions) makes its own query. So the tree is descended at most
-//! about once per 100 points instead of once per point. Each point then picks its neighbours
-//! among its leaf's candidates by brute force: f32 distances to all of them and comparison
+//! wider than its cell (sparse regions) makes its own query, or, when it has fewer than k + 1
+//! positions (dust, isolated returns), asks the tree for the k + 3 positions nearest to each
+//! of its points (see `nearest_mean`): their neighbourhoods are wide, and a candidate set of
+//! the whole leaf would hold thousands of positions. So the tree is descended about once per
+//! 100 points instead of once per point. Each point then picks its neighbours among its
+//! leaf's candidates by brute force: f32 distances to all of them and comparison
 //! masks (vectorised) keep those within 1.25 times the previous point's neighbourhood radius
 //! (about 1.3 times the k + 1 needed) or, when fewer than k + 1 are, within a
 //! triangle-inequality bound (about twice). Those are sorted by counting for each how many are
@@ -543,8 +546,68 @@ fn append_within(run: &Run, centre: &[f32; 3], radius2: f32, scratch: &mut Scrat
     });
 }
 
-/// Mean neighbour distances of the positions `start..end` (a leaf) with its own tree query.
+/// Mean neighbour distances of the positions `start..end` (a leaf) with its own tree queries.
 fn block_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, out: &mut [f64]) {
+    // A leaf of a few isolated points (dust) spans a wide neighbourhood: on the peers' cloud
+    // the 1,600 leaves of fewer than k + 1 points that could not share their cell's query
+    // held 4,900 points but found 3.9 million candidates, about half the run's. A k-nearest
+    // query per point costs a fraction of that.
+    if end - start < run.query_len.get() {
+        for (u, mean) in (start..end).zip(out.iter_mut()) {
+            match nearest_mean(run, u, scratch) {
+                Some(m) => *mean = m,
+                None => leaf_query_means(run, (u, u + 1), scratch, std::slice::from_mut(mean)),
+            }
+        }
+        return;
+    }
+    leaf_query_means(run, (start, end), scratch, out);
+}
+
+/// Positions asked of the tree beyond `query_len` by `nearest_mean`, so that the last one
+/// asked is usually clearly farther than the `query_len`-th (none would make it the same).
+const NEAREST_EXTRA: usize = 2;
+
+/// The mean neighbour distance of position `u` from one k-nearest query of the tree, or
+/// `None` when f32 rounding could have left a nearer position out of the answer.
+fn nearest_mean(run: &Run, u: usize, scratch: &mut Scratch) -> Option<f64> {
+    let points = &run.unique.points;
+    let p = &points[u];
+    let asked = NonZeroUsize::new(run.query_len.get() + NEAREST_EXTRA).expect("positive");
+    let found = run
+        .tree
+        .query(p)
+        .nearest_n::<SquaredEuclidean<f32>>(asked)
+        .with_scratch(&mut scratch.query)
+        .execute();
+    let near = &mut scratch.near;
+    near.clear();
+    near.extend(
+        found
+            .iter()
+            .map(|c| (distance(p, &points[c.item as usize]), c.item)),
+    );
+    near.sort_unstable_by_key(|&(d, _)| d.to_bits());
+    if found.len() == asked.get() {
+        // Positions left out have tree distances of at least the last one's, which is within
+        // a few 1e-7 of their exact one: the exact query_len nearest are all here when the
+        // query_len-th is clearly nearer.
+        let last = found.iter().map(|c| c.distance).fold(0.0f32, f32::max) as f64;
+        let kth = near[run.query_len.get() - 1].0;
+        if kth * kth * (1.0 + 1e-5) + 1e-18 >= last * (1.0 - 1e-5) {
+            return None;
+        }
+    }
+    Some(mean_of_nearest(near, u, &run.unique.multiplicity, run.k))
+}
+
+/// Mean neighbour distances of the positions `start..end` (a leaf) with one radius query.
+fn leaf_query_means(
+    run: &Run,
+    (start, end): (usize, usize),
+    scratch: &mut Scratch,
+    out: &mut [f64],
+) {
     let block = &run.unique.points[start..end];
     let shape = leaf_shape(run, block, &[], scratch);
     let radius = margin(shape.reach + 2.0 * shape.rho);
@@ -1168,6 +1231,50 @@ mod tests {
         // k = 4: each origin copy has 300 zero-distance neighbours.
         let got = sor_on(&pts, 4, 1.0).unwrap();
         assert_eq!(got.mean_distance[150], 0.0);
+    }
+
+    #[test]
+    fn a_nearest_query_equals_brute_force_or_declines() {
+        let k = 16;
+        let run_on = |pts: &[[f32; 3]], check: &mut dyn FnMut(&Run, &mut Scratch)| {
+            let unique = unique_positions(&cloud_of(pts)).unwrap();
+            let tree = ImmutableKdTree::new_from_slice(&unique.points).unwrap();
+            let run = Run {
+                tree: &tree,
+                unique: &unique,
+                query_len: NonZeroUsize::new(k + 1).unwrap(),
+                k,
+                avx512: false,
+            };
+            check(&run, &mut Scratch::new(&tree));
+        };
+        // Dust around a dense blob: every answer it gives is the brute-force one.
+        let mut rng = SplitMix(5);
+        let pts: Vec<[f32; 3]> = (0..800)
+            .map(|i| {
+                let s = if i % 4 == 0 { 30.0 } else { 1.0 };
+                [rng.unit() * s, rng.unit() * s, rng.unit() * s * 0.2]
+            })
+            .collect();
+        let (want, _) = brute_force(&pts, k, 1.0);
+        run_on(&pts, &mut |run, scratch| {
+            let mut answered = 0;
+            for (i, &u) in run.unique.of_point.iter().enumerate() {
+                if let Some(mean) = nearest_mean(run, u as usize, scratch) {
+                    assert_eq!(mean, want[i], "point {i}");
+                    answered += 1;
+                }
+            }
+            assert!(answered > 790, "answered {answered} of 800");
+        });
+        // On a grid the 17th to 19th nearest tie (up to f32 rounding): the query declines.
+        let grid: Vec<[f32; 3]> = (0..400)
+            .map(|i| [(i % 20) as f32 * 0.1, (i / 20) as f32 * 0.1, 0.0])
+            .collect();
+        run_on(&grid, &mut |run, scratch| {
+            let centre = run.unique.of_point[10 * 20 + 10] as usize;
+            assert_eq!(nearest_mean(run, centre, scratch), None);
+        });
     }
 
     #[test]
