@@ -167,18 +167,62 @@ fn spread_bits_3(v: u64) -> u64 {
     x
 }
 
-fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
-    let n = cloud.len();
-    if let Some(i) = (0..n).into_par_iter().find_first(|&i| {
-        !(cloud.x[i].is_finite() && cloud.y[i].is_finite() && cloud.z[i].is_finite())
-    }) {
+/// The bounding box of a cloud's coordinates, or an error naming the first non-finite one.
+fn finite_bounds(cloud: &PointCloud) -> Result<([f64; 3], [f64; 3]), StageError> {
+    // One pass per axis that also checks finiteness (`f32::min` would skip a NaN); the point
+    // is looked for only when there is one.
+    let axis = |values: &[f32]| {
+        values
+            .par_iter()
+            .fold(
+                || (f32::INFINITY, f32::NEG_INFINITY, true),
+                |(lo, hi, finite), &v| (lo.min(v), hi.max(v), finite & v.is_finite()),
+            )
+            .reduce(
+                || (f32::INFINITY, f32::NEG_INFINITY, true),
+                |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 & b.2),
+            )
+    };
+    let [x, y, z] = [&cloud.x, &cloud.y, &cloud.z].map(|values| axis(values));
+    if !(x.2 && y.2 && z.2) {
+        let finite =
+            |i: usize| cloud.x[i].is_finite() && cloud.y[i].is_finite() && cloud.z[i].is_finite();
+        let i = (0..cloud.len())
+            .into_par_iter()
+            .find_first(|&i| !finite(i))
+            .expect("a non-finite coordinate");
         return Err(StageError::input(format!(
             "point {i} has a non-finite coordinate ({}, {}, {})",
             cloud.x[i], cloud.y[i], cloud.z[i]
         )));
     }
-    let (lo, hi) = cloud.bounds().expect("non-empty cloud");
-    let extent = (hi - lo).max().max(f64::MIN_POSITIVE);
+    Ok((
+        [x.0, y.0, z.0].map(f64::from),
+        [x.1, y.1, z.1].map(f64::from),
+    ))
+}
+
+/// `values` cut into consecutive parts of the given lengths.
+fn split_by_counts<'a, T>(mut values: &'a mut [T], counts: &[usize]) -> Vec<&'a mut [T]> {
+    counts
+        .iter()
+        .map(|&count| {
+            let (part, rest) = std::mem::take(&mut values).split_at_mut(count);
+            values = rest;
+            part
+        })
+        .collect()
+}
+
+/// Sorted slots per chunk of the parallel merge of duplicates.
+const MERGE_CHUNK: usize = 1 << 16;
+
+fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
+    let n = cloud.len();
+    let (lo, hi) = finite_bounds(cloud)?;
+    let extent = (0..3)
+        .map(|a| hi[a] - lo[a])
+        .fold(f64::MIN_POSITIVE, f64::max);
     let scale = ((1u64 << 21) - 1) as f64 / extent;
     // `+ 0.0` turns -0.0 into +0.0 so equal values have equal bits.
     let bits = |v: f32| (v + 0.0).to_bits();
@@ -190,9 +234,9 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
         .into_par_iter()
         .map(|i| {
             let q = |v: f32, lo: f64| (((v as f64 - lo) * scale) as u64).min((1 << 21) - 1);
-            let code = spread_bits_3(q(cloud.x[i], lo.x))
-                | (spread_bits_3(q(cloud.y[i], lo.y)) << 1)
-                | (spread_bits_3(q(cloud.z[i], lo.z)) << 2);
+            let code = spread_bits_3(q(cloud.x[i], lo[0]))
+                | (spread_bits_3(q(cloud.y[i], lo[1])) << 1)
+                | (spread_bits_3(q(cloud.z[i], lo[2])) << 2);
             (code, i as u32)
         })
         .collect();
@@ -203,36 +247,62 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
     keys.par_chunk_by_mut(|a, b| a.0 == b.0)
         .filter(|run| run.len() > 1)
         .for_each(|run| run.sort_unstable_by_key(|&(_, i)| bits_of(i)));
-    // The sorted slots where a new position starts, then one entry per position (in
-    // parallel: on one thread this took some 14 ms of the 1,000,000-point SOR).
+    // Whether a new position starts at a sorted slot. The coordinates (random reads) are
+    // compared only where the codes are equal, which is rare.
     let starts_here = |s: usize| {
         s == 0 || keys[s].0 != keys[s - 1].0 || bits_of(keys[s].1) != bits_of(keys[s - 1].1)
     };
-    let starts: Vec<usize> = (0..n).into_par_iter().filter(|&s| starts_here(s)).collect();
-    let end_of = |u: usize| starts.get(u + 1).copied().unwrap_or(n);
-    let points: Vec<[f32; 3]> = starts
-        .par_iter()
-        .map(|&s| bits_of(keys[s].1).map(f32::from_bits))
+    // A parallel compaction in two passes over chunks of slots: count the positions that
+    // start in each chunk, then let each chunk write its own range of the outputs.
+    let counts: Vec<usize> = (0..n.div_ceil(MERGE_CHUNK))
+        .into_par_iter()
+        .map(|c| {
+            (c * MERGE_CHUNK..n.min((c + 1) * MERGE_CHUNK))
+                .filter(|&s| starts_here(s))
+                .count()
+        })
         .collect();
-    let codes: Vec<u64> = starts.par_iter().map(|&s| keys[s].0).collect();
-    let multiplicity: Vec<u32> = starts
-        .par_iter()
-        .enumerate()
-        .map(|(u, &s)| (end_of(u) - s) as u32)
-        .collect();
-    let of_point: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(0)).collect();
-    starts.par_iter().enumerate().for_each(|(u, &s)| {
-        for &(_, i) in &keys[s..end_of(u)] {
-            of_point[i as usize].store(u as u32, Ordering::Relaxed);
-        }
+    let unique = counts.iter().sum();
+    let mut points = vec![[0.0f32; 3]; unique];
+    let mut code = vec![0u64; unique];
+    let mut first_slot = vec![0u32; unique];
+    let of_point: Vec<AtomicU32> = (0..n).into_par_iter().map(|_| AtomicU32::new(0)).collect();
+    let parts = split_by_counts(&mut points, &counts)
+        .into_iter()
+        .zip(split_by_counts(&mut code, &counts))
+        .zip(split_by_counts(&mut first_slot, &counts));
+    let offsets = counts.iter().scan(0, |offset, &count| {
+        *offset += count;
+        Some(*offset - count)
     });
+    let parts: Vec<_> = parts.zip(offsets).enumerate().collect();
+    parts
+        .into_par_iter()
+        .for_each(|(c, (((points, code), first_slot), offset))| {
+            // Slots before the chunk's first start belong to the previous chunk's last position.
+            let mut written = 0;
+            let slots = c * MERGE_CHUNK..n.min((c + 1) * MERGE_CHUNK);
+            for (s, &(slot_code, i)) in slots.clone().zip(&keys[slots]) {
+                if starts_here(s) {
+                    points[written] = bits_of(i).map(f32::from_bits);
+                    code[written] = slot_code;
+                    first_slot[written] = s as u32;
+                    written += 1;
+                }
+                of_point[i as usize].store((offset + written - 1) as u32, Ordering::Relaxed);
+            }
+        });
+    let multiplicity = (0..unique)
+        .into_par_iter()
+        .map(|u| first_slot.get(u + 1).map_or(n as u32, |&next| next) - first_slot[u])
+        .collect();
     let of_point = of_point
         .into_par_iter()
         .map(AtomicU32::into_inner)
         .collect();
     Ok(UniquePositions {
         points,
-        code: codes,
+        code,
         multiplicity,
         of_point,
     })
@@ -1231,6 +1301,37 @@ mod tests {
         // k = 4: each origin copy has 300 zero-distance neighbours.
         let got = sor_on(&pts, 4, 1.0).unwrap();
         assert_eq!(got.mean_distance[150], 0.0);
+    }
+
+    #[test]
+    fn the_merge_of_duplicates_holds_across_its_chunks() {
+        // Runs of copies that straddle the chunk boundaries, one of them longer than a chunk.
+        let mut rng = SplitMix(11);
+        let distinct: Vec<[f32; 3]> = (0..5000)
+            .map(|_| [rng.unit() * 10.0, rng.unit() * 10.0, rng.unit()])
+            .collect();
+        let mut pts: Vec<[f32; 3]> = (0..150_000)
+            .map(|_| distinct[(rng.next() % 5000) as usize])
+            .collect();
+        pts.extend(std::iter::repeat_n([-1.0f32, -1.0, -1.0], MERGE_CHUNK + 10));
+        let unique = unique_positions(&cloud_of(&pts)).unwrap();
+        let bits = |p: &[f32; 3]| p.map(f32::to_bits);
+        let mut seen: Vec<[u32; 3]> = pts.iter().map(bits).collect();
+        seen.sort_unstable();
+        seen.dedup();
+        assert_eq!(unique.points.len(), seen.len());
+        assert!(unique.code.windows(2).all(|w| w[0] <= w[1]), "Morton order");
+        let mut count = vec![0u32; unique.points.len()];
+        for (p, &u) in pts.iter().zip(&unique.of_point) {
+            assert_eq!(bits(p), bits(&unique.points[u as usize]));
+            count[u as usize] += 1;
+        }
+        assert_eq!(count, unique.multiplicity);
+        assert_eq!(
+            unique.multiplicity[0],
+            MERGE_CHUNK as u32 + 10,
+            "the far copies"
+        );
     }
 
     #[test]
