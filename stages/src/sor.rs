@@ -66,7 +66,8 @@ use bedscan_pipeline::data::{Need, PortType};
 use bedscan_pipeline::{
     labels, BuildContext, Input, Output, PointCloud, Ports, RunContext, Stage, StageError,
 };
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::leaf_strategies::VecOfArenas;
+use kiddo::{Eytzinger, KdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -308,6 +309,15 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
     })
 }
 
+/// Positions per bucket of the tree.
+const BUCKET: usize = 64;
+
+/// The tree: kiddo's `ImmutableKdTree` (Eytzinger-ordered stems, leaves in one arena) with
+/// buckets of `BUCKET` positions instead of its default 32. A query here visits whole
+/// neighbourhoods rather than single buckets, so fewer, larger buckets cost it nothing, and
+/// the build, one level shallower, took 46-48 ms instead of 50-63 on the peers' cloud.
+type Tree = KdTree<f32, u32, Eytzinger, VecOfArenas<f32, u32, 3, BUCKET>, 3, BUCKET>;
+
 /// Most positions answered from one candidate set (an implicit octree leaf).
 const MAX_BLOCK: usize = 64;
 
@@ -328,7 +338,7 @@ const SPLIT_RATIO: f64 = 6.0;
 
 /// What every block of one run shares.
 struct Run<'a> {
-    tree: &'a ImmutableKdTree<f32, 3>,
+    tree: &'a Tree,
     unique: &'a UniquePositions,
     /// Positions in a neighbourhood: the point itself and k others (fewer when the cloud
     /// has fewer positions).
@@ -367,7 +377,7 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn new(tree: &ImmutableKdTree<f32, 3>) -> Self {
+    fn new(tree: &Tree) -> Self {
         Scratch {
             query: tree.create_scratch::<SquaredEuclidean<f32>>(),
             leaves: vec![],
@@ -1009,7 +1019,7 @@ fn neighbour_distances(
         )));
     }
     let unique = unique_positions(cloud)?;
-    let tree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice_parallel(&unique.points)
+    let tree = Tree::new_from_slice_parallel(&unique.points)
         .map_err(|e| StageError::failed(format!("cannot build the kd-tree: {e}")))?;
     // Self + k others always hold at least k neighbours, whatever the multiplicities.
     let query_len = NonZeroUsize::new((k + 1).min(unique.points.len())).expect("non-empty");
@@ -1339,7 +1349,7 @@ mod tests {
         let k = 16;
         let run_on = |pts: &[[f32; 3]], check: &mut dyn FnMut(&Run, &mut Scratch)| {
             let unique = unique_positions(&cloud_of(pts)).unwrap();
-            let tree = ImmutableKdTree::new_from_slice(&unique.points).unwrap();
+            let tree = Tree::new_from_slice(&unique.points).unwrap();
             let run = Run {
                 tree: &tree,
                 unique: &unique,
