@@ -155,6 +155,8 @@ struct UniquePositions {
     multiplicity: Vec<u32>,
     /// Index into `points` of each input point.
     of_point: Vec<u32>,
+    /// Whether every multiplicity is 1.
+    distinct: bool,
 }
 
 /// Spreads the low 21 bits of `v` to every third bit.
@@ -302,6 +304,7 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
         .map(AtomicU32::into_inner)
         .collect();
     Ok(UniquePositions {
+        distinct: unique == n,
         points,
         code,
         multiplicity,
@@ -678,7 +681,7 @@ fn nearest_mean(run: &Run, u: usize, scratch: &mut Scratch) -> Option<f64> {
             return None;
         }
     }
-    Some(mean_of_nearest(near, u, &run.unique.multiplicity, run.k))
+    Some(mean_of_nearest(near, u, run.unique, run.k))
 }
 
 /// Mean neighbour distances of the positions `start..end` (a leaf) with one radius query.
@@ -804,7 +807,7 @@ fn leaf_means(
         // Ascending exact distances (non-negative: bit order is value order).
         near.sort_unstable_by_key(|&(d, _)| d.to_bits());
         previous = Some((p, near[query_len.get() - 1].0));
-        *mean = mean_of_nearest(near, start + offset, &run.unique.multiplicity, run.k);
+        *mean = mean_of_nearest(near, start + offset, run.unique, run.k);
     }
 }
 
@@ -969,8 +972,16 @@ fn rank_sort(passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
 }
 
 /// Mean distance from position `u` to its `k` nearest neighbours, given the distances to the
-/// positions nearest to it (ascending, `u` itself among them) and the multiplicities.
-fn mean_of_nearest(nearest: &[(f64, u32)], u: usize, multiplicity: &[u32], k: usize) -> f64 {
+/// positions nearest to it (ascending, `u` itself among them).
+fn mean_of_nearest(nearest: &[(f64, u32)], u: usize, unique: &UniquePositions, k: usize) -> f64 {
+    if unique.distinct {
+        // Without duplicates `u` is the only position at distance 0, so the first, and the
+        // next k are its neighbours: one sum, without the loads and branches below.
+        debug_assert_eq!(nearest[0].1 as usize, u);
+        let sum = nearest[1..=k].iter().fold(0.0f64, |sum, &(d, _)| sum + d);
+        return sum / k as f64;
+    }
+    let multiplicity = &unique.multiplicity;
     let mut remaining = k;
     // The other copies of this position are neighbours at distance 0.
     remaining -= (multiplicity[u] as usize - 1).min(remaining);
