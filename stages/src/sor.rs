@@ -633,8 +633,8 @@ fn append_within(run: &Run, centre: &[f32; 3], radius2: f32, scratch: &mut Scrat
 fn block_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, out: &mut [f64]) {
     // A leaf of a few isolated points (dust) spans a wide neighbourhood: on the peers' cloud
     // the 1,600 leaves of fewer than k + 1 points that could not share their cell's query
-    // held 4,900 points but found 3.9 million candidates, about half the run's. A k-nearest
-    // query per point costs a fraction of that.
+    // held 4,900 points but found 3.9 million candidates, as many as all other leaves
+    // together. A k-nearest query per point costs a fraction of that.
     if end - start < run.query_len.get() {
         for (u, mean) in (start..end).zip(out.iter_mut()) {
             match nearest_mean(run, u, scratch) {
