@@ -605,10 +605,11 @@ fn group_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, o
 
 /// Appends to `scratch.found` (f32 squared distance bits, position) of the group's shared
 /// answer within `radius2` of `centre`; with AVX-512 where it is there.
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
 fn append_within(run: &Run, centre: &[f32; 3], radius2: f32, scratch: &mut Scratch) {
-    let [x, y, z] = &scratch.shared;
     #[cfg(target_arch = "x86_64")]
     if run.avx512 {
+        let [x, y, z] = &scratch.shared;
         // SAFETY: `run.avx512` is set only where the CPU has AVX-512F.
         unsafe {
             avx512::append_within(
