@@ -1030,6 +1030,13 @@ fn neighbour_distances(
             k + 1
         )));
     }
+    if u32::try_from(n).is_err() {
+        // Positions are indexed by u32 (the tree's items, the sort keys).
+        return Err(StageError::input(format!(
+            "the cloud has {n} points; statistical outlier removal handles at most {}",
+            u32::MAX
+        )));
+    }
     let unique = unique_positions(cloud)?;
     let tree = Tree::new_from_slice_parallel(&unique.points)
         .map_err(|e| StageError::failed(format!("cannot build the kd-tree: {e}")))?;
