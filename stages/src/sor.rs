@@ -66,7 +66,7 @@ use bedscan_pipeline::data::{Need, PortType};
 use bedscan_pipeline::{
     labels, BuildContext, Input, Output, PointCloud, Ports, RunContext, Stage, StageError,
 };
-use kiddo::leaf_strategies::VecOfArenas;
+use kiddo::leaf_strategies::FlatVec;
 use kiddo::{Eytzinger, KdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use schemars::JsonSchema;
@@ -315,11 +315,15 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
 /// Positions per bucket of the tree.
 const BUCKET: usize = 64;
 
-/// The tree: kiddo's `ImmutableKdTree` (Eytzinger-ordered stems, leaves in one arena) with
-/// buckets of `BUCKET` positions instead of its default 32. A query here visits whole
-/// neighbourhoods rather than single buckets, so fewer, larger buckets cost it nothing, and
-/// the build, one level shallower, took 46-48 ms instead of 50-63 on the peers' cloud.
-type Tree = KdTree<f32, u32, Eytzinger, VecOfArenas<f32, u32, 3, BUCKET>, 3, BUCKET>;
+/// The tree: a kiddo immutable kd-tree. `kiddo::ImmutableKdTree` is an alias for `KdTree`
+/// with Eytzinger-ordered stems, arena leaves (`VecOfArenas`) and buckets of 32; this one keeps
+/// the stems but takes kiddo's other immutable leaf layout, `FlatVec` (one array per axis, each
+/// leaf a range of it), and buckets of `BUCKET` positions. A query here visits whole
+/// neighbourhoods rather than single buckets, so larger buckets cost it nothing, and the build
+/// is one level shallower. On the peers' cloud, buckets of 64 built in 46-48 ms instead of
+/// 50-63; `FlatVec` then built in 35-38 ms instead of 43-45 and its queries took the cells'
+/// work from 226-247 ms to 218-224. 16, 32 and 128 positions per bucket were slower.
+type Tree = KdTree<f32, u32, Eytzinger, FlatVec<f32, u32, 3, BUCKET>, 3, BUCKET>;
 
 /// Most positions answered from one candidate set (an implicit octree leaf).
 const MAX_BLOCK: usize = 64;
