@@ -75,6 +75,9 @@ impl Frame {
     }
 }
 
+/// Axis-aligned bounds of a cloud: (min, max), metres.
+pub type Bounds = (Vector3<f64>, Vector3<f64>);
+
 /// A structure-of-arrays point cloud. `x`, `y`, `z` always exist; every other attribute is
 /// optional because not every source has it (a LAS file from elsewhere has no alpha).
 #[derive(Clone, Debug)]
@@ -276,25 +279,34 @@ impl PointCloud {
     }
 
     /// Axis-aligned bounds (min, max) in f64, `None` for an empty cloud.
-    pub fn bounds(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    pub fn bounds(&self) -> Option<Bounds> {
+        self.bounds_and_finite().map(|(bounds, _)| bounds)
+    }
+
+    /// [`bounds`](Self::bounds) over the finite coordinates, and whether every coordinate is
+    /// finite, in the same single pass per axis.
+    pub fn bounds_and_finite(&self) -> Option<(Bounds, bool)> {
         if self.is_empty() {
             return None;
         }
         let mm = |c: &[f32]| {
             c.par_iter()
                 .fold(
-                    || (f32::INFINITY, f32::NEG_INFINITY),
-                    |(lo, hi), &v| (lo.min(v), hi.max(v)),
+                    || (f32::INFINITY, f32::NEG_INFINITY, true),
+                    |(lo, hi, finite), &v| (lo.min(v), hi.max(v), finite & v.is_finite()),
                 )
                 .reduce(
-                    || (f32::INFINITY, f32::NEG_INFINITY),
-                    |a, b| (a.0.min(b.0), a.1.max(b.1)),
+                    || (f32::INFINITY, f32::NEG_INFINITY, true),
+                    |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 & b.2),
                 )
         };
         let (x, y, z) = (mm(&self.x), mm(&self.y), mm(&self.z));
         Some((
-            Vector3::new(x.0 as f64, y.0 as f64, z.0 as f64),
-            Vector3::new(x.1 as f64, y.1 as f64, z.1 as f64),
+            (
+                Vector3::new(x.0 as f64, y.0 as f64, z.0 as f64),
+                Vector3::new(x.1 as f64, y.1 as f64, z.1 as f64),
+            ),
+            x.2 && y.2 && z.2,
         ))
     }
 }
@@ -302,6 +314,32 @@ impl PointCloud {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bounds_say_whether_every_coordinate_is_finite() {
+        let cloud = |z: f32| {
+            PointCloud::from_xyz(
+                Frame::Unknown,
+                vec![1.0, -2.0],
+                vec![0.5, 3.0],
+                vec![z, 4.0],
+            )
+        };
+        let ((lo, hi), finite) = cloud(-1.0).bounds_and_finite().unwrap();
+        assert_eq!(
+            (lo, hi),
+            (Vector3::new(-2.0, 0.5, -1.0), Vector3::new(1.0, 3.0, 4.0))
+        );
+        assert!(finite);
+        for bad in [f32::NAN, f32::INFINITY] {
+            assert!(!cloud(bad).bounds_and_finite().unwrap().1, "{bad}");
+        }
+        // `bounds` skips a NaN.
+        assert_eq!(cloud(f32::NAN).bounds().unwrap().0.z, 4.0);
+        assert!(PointCloud::from_xyz(Frame::Unknown, vec![], vec![], vec![])
+            .bounds_and_finite()
+            .is_none());
+    }
 
     #[test]
     fn filter_keeps_order_and_shares_nothing_it_does_not_have() {

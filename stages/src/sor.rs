@@ -155,8 +155,13 @@ struct UniquePositions {
     multiplicity: Vec<u32>,
     /// Index into `points` of each input point.
     of_point: Vec<u32>,
+}
+
+impl UniquePositions {
     /// Whether every multiplicity is 1.
-    distinct: bool,
+    fn distinct(&self) -> bool {
+        self.points.len() == self.of_point.len()
+    }
 }
 
 /// Spreads the low 21 bits of `v` to every third bit.
@@ -168,41 +173,6 @@ fn spread_bits_3(v: u64) -> u64 {
     x = (x | (x << 4)) & 0x10c30c30c30c30c3;
     x = (x | (x << 2)) & 0x1249249249249249;
     x
-}
-
-/// The bounding box of a cloud's coordinates, or an error naming the first non-finite one.
-fn finite_bounds(cloud: &PointCloud) -> Result<([f64; 3], [f64; 3]), StageError> {
-    // One pass per axis that also checks finiteness (`f32::min` would skip a NaN); the point
-    // is looked for only when there is one.
-    let axis = |values: &[f32]| {
-        values
-            .par_iter()
-            .fold(
-                || (f32::INFINITY, f32::NEG_INFINITY, true),
-                |(lo, hi, finite), &v| (lo.min(v), hi.max(v), finite & v.is_finite()),
-            )
-            .reduce(
-                || (f32::INFINITY, f32::NEG_INFINITY, true),
-                |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 & b.2),
-            )
-    };
-    let [x, y, z] = [&cloud.x, &cloud.y, &cloud.z].map(|values| axis(values));
-    if !(x.2 && y.2 && z.2) {
-        let finite =
-            |i: usize| cloud.x[i].is_finite() && cloud.y[i].is_finite() && cloud.z[i].is_finite();
-        let i = (0..cloud.len())
-            .into_par_iter()
-            .find_first(|&i| !finite(i))
-            .expect("a non-finite coordinate");
-        return Err(StageError::input(format!(
-            "point {i} has a non-finite coordinate ({}, {}, {})",
-            cloud.x[i], cloud.y[i], cloud.z[i]
-        )));
-    }
-    Ok((
-        [x.0, y.0, z.0].map(f64::from),
-        [x.1, y.1, z.1].map(f64::from),
-    ))
 }
 
 /// `values` cut into consecutive parts of the given lengths.
@@ -222,10 +192,20 @@ const MERGE_CHUNK: usize = 1 << 16;
 
 fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
     let n = cloud.len();
-    let (lo, hi) = finite_bounds(cloud)?;
-    let extent = (0..3)
-        .map(|a| hi[a] - lo[a])
-        .fold(f64::MIN_POSITIVE, f64::max);
+    let ((lo, hi), finite) = cloud.bounds_and_finite().expect("non-empty cloud");
+    if !finite {
+        let finite_at =
+            |i: usize| cloud.x[i].is_finite() && cloud.y[i].is_finite() && cloud.z[i].is_finite();
+        let i = (0..n)
+            .into_par_iter()
+            .find_first(|&i| !finite_at(i))
+            .expect("a non-finite coordinate");
+        return Err(StageError::input(format!(
+            "point {i} has a non-finite coordinate ({}, {}, {})",
+            cloud.x[i], cloud.y[i], cloud.z[i]
+        )));
+    }
+    let extent = (hi - lo).max().max(f64::MIN_POSITIVE);
     let scale = ((1u64 << 21) - 1) as f64 / extent;
     // `+ 0.0` turns -0.0 into +0.0 so equal values have equal bits.
     let bits = |v: f32| (v + 0.0).to_bits();
@@ -237,9 +217,9 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
         .into_par_iter()
         .map(|i| {
             let q = |v: f32, lo: f64| (((v as f64 - lo) * scale) as u64).min((1 << 21) - 1);
-            let code = spread_bits_3(q(cloud.x[i], lo[0]))
-                | (spread_bits_3(q(cloud.y[i], lo[1])) << 1)
-                | (spread_bits_3(q(cloud.z[i], lo[2])) << 2);
+            let code = spread_bits_3(q(cloud.x[i], lo.x))
+                | (spread_bits_3(q(cloud.y[i], lo.y)) << 1)
+                | (spread_bits_3(q(cloud.z[i], lo.z)) << 2);
             (code, i as u32)
         })
         .collect();
@@ -304,7 +284,6 @@ fn unique_positions(cloud: &PointCloud) -> Result<UniquePositions, StageError> {
         .map(AtomicU32::into_inner)
         .collect();
     Ok(UniquePositions {
-        distinct: unique == n,
         points,
         code,
         multiplicity,
@@ -594,7 +573,7 @@ fn group_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, o
     for (&(s, e), shape) in leaves.iter().zip(&shapes) {
         let out = &mut out[s - start..e - start];
         if !shares(shape) {
-            block_means(run, (s, e), scratch, out);
+            block_means(run, (s, e), Some(*shape), scratch, out);
             continue;
         }
         // The positions of the group's answer within reach + 2 rho of the leaf's centre.
@@ -634,8 +613,16 @@ fn append_within(run: &Run, centre: &[f32; 3], radius2: f32, scratch: &mut Scrat
     });
 }
 
-/// Mean neighbour distances of the positions `start..end` (a leaf) with its own tree queries.
-fn block_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, out: &mut [f64]) {
+/// Mean neighbour distances of the positions `start..end` (a leaf) with its own tree queries;
+/// `shape` is the leaf's when the caller has it (only a leaf of at least `query_len` positions
+/// uses one, and its shape depends on nothing but those positions).
+fn block_means(
+    run: &Run,
+    (start, end): (usize, usize),
+    shape: Option<Shape>,
+    scratch: &mut Scratch,
+    out: &mut [f64],
+) {
     // A leaf of a few isolated points (dust) spans a wide neighbourhood: on the peers' cloud
     // the 1,600 leaves of fewer than k + 1 points that could not share their cell's query
     // held 4,900 points but found 3.9 million candidates, as many as all other leaves
@@ -644,12 +631,14 @@ fn block_means(run: &Run, (start, end): (usize, usize), scratch: &mut Scratch, o
         for (u, mean) in (start..end).zip(out.iter_mut()) {
             match nearest_mean(run, u, scratch) {
                 Some(m) => *mean = m,
-                None => leaf_query_means(run, (u, u + 1), scratch, std::slice::from_mut(mean)),
+                None => {
+                    leaf_query_means(run, (u, u + 1), None, scratch, std::slice::from_mut(mean))
+                }
             }
         }
         return;
     }
-    leaf_query_means(run, (start, end), scratch, out);
+    leaf_query_means(run, (start, end), shape, scratch, out);
 }
 
 /// Positions asked of the tree beyond `query_len` by `nearest_mean`, so that the last one
@@ -677,10 +666,11 @@ fn nearest_mean(run: &Run, u: usize, scratch: &mut Scratch) -> Option<f64> {
     );
     near.sort_unstable_by_key(|&(d, _)| d.to_bits());
     if found.len() == asked.get() {
-        // Positions left out have tree distances of at least the last one's, which is within
+        // The answer is ascending. Positions left out have tree distances of at least the
+        // last one's, which is within
         // a few 1e-7 of their exact one: the exact query_len nearest are all here when the
         // query_len-th is clearly nearer.
-        let last = found.iter().map(|c| c.distance).fold(0.0f32, f32::max) as f64;
+        let last = found.last().expect("asked for some").distance as f64;
         let kth = near[run.query_len.get() - 1].0;
         if kth * kth * (1.0 + 1e-5) + 1e-18 >= last * (1.0 - 1e-5) {
             return None;
@@ -693,11 +683,12 @@ fn nearest_mean(run: &Run, u: usize, scratch: &mut Scratch) -> Option<f64> {
 fn leaf_query_means(
     run: &Run,
     (start, end): (usize, usize),
+    shape: Option<Shape>,
     scratch: &mut Scratch,
     out: &mut [f64],
 ) {
     let block = &run.unique.points[start..end];
-    let shape = leaf_shape(run, block, &[], scratch);
+    let shape = shape.unwrap_or_else(|| leaf_shape(run, block, &[], scratch));
     let radius = margin(shape.reach + 2.0 * shape.rho);
     let found = &mut scratch.found;
     found.clear();
@@ -738,8 +729,8 @@ fn leaf_means(
         // have a candidate set far larger than needed: halve it.
         let mid = start + (end - start) / 2;
         let (first, second) = out.split_at_mut(mid - start);
-        block_means(run, (start, mid), scratch, first);
-        block_means(run, (mid, end), scratch, second);
+        block_means(run, (start, mid), None, scratch, first);
+        block_means(run, (mid, end), None, scratch, second);
         return;
     }
     // The candidates: the positions within r + 2 rho of c.
@@ -979,7 +970,7 @@ fn rank_sort(passing: &mut Vec<u64>, sorted: &mut Vec<u64>) {
 /// Mean distance from position `u` to its `k` nearest neighbours, given the distances to the
 /// positions nearest to it (ascending, `u` itself among them).
 fn mean_of_nearest(nearest: &[(f64, u32)], u: usize, unique: &UniquePositions, k: usize) -> f64 {
-    if unique.distinct {
+    if unique.distinct() {
         // Without duplicates `u` is the only position at distance 0, so the first, and the
         // next k are its neighbours: one sum, without the loads and branches below.
         debug_assert_eq!(nearest[0].1 as usize, u);

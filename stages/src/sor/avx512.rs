@@ -288,20 +288,34 @@ mod tests {
         }
     }
 
-    #[test]
-    fn cuts_the_same_candidates_as_the_portable_code() {
+    /// Whether the comparisons can run here (they are skipped, saying so, where not).
+    fn can_compare() -> bool {
         if !available() {
             eprintln!("no AVX-512 on this CPU: nothing to compare");
+        }
+        available()
+    }
+
+    /// The portable path's f32 squared distances from the case's point to its candidates.
+    fn portable_coarse(case: &Case, coarse: &mut Vec<f32>) {
+        coarse.clear();
+        let candidates = [case.x.clone(), case.y.clone(), case.z.clone()];
+        super::super::coarse_distances(&case.p, &candidates, coarse);
+    }
+
+    #[test]
+    fn cuts_the_same_candidates_as_the_portable_code() {
+        if !can_compare() {
             return;
         }
         let mut cases = TiedCases(5);
         let (mut coarse, mut want, mut got) = (vec![], vec![], vec![]);
         for case in 0..500 {
             let len = case % 300;
-            let Case { x, y, z, p, bound2 } = cases.next(len);
+            let case_data = cases.next(len);
+            portable_coarse(&case_data, &mut coarse);
+            let Case { x, y, z, p, bound2 } = case_data;
             let items: Vec<u32> = (0..len as u32).map(|i| i * 7 + 3).collect();
-            coarse.clear();
-            super::super::coarse_distances(&p, &[x.clone(), y.clone(), z.clone()], &mut coarse);
             want.clear();
             super::super::for_each_within(&coarse, bound2, |j, d2| {
                 want.push((d2.to_bits(), items[j]))
@@ -315,8 +329,7 @@ mod tests {
 
     #[test]
     fn equals_the_portable_selection() {
-        if !available() {
-            eprintln!("no AVX-512 on this CPU: nothing to compare");
+        if !can_compare() {
             return;
         }
         let mut cases = TiedCases(11);
@@ -325,9 +338,9 @@ mod tests {
         let mut compared = [0usize; 3];
         for case in 0..3000 {
             // Up to 64, where the portable code keeps every passing candidate.
-            let Case { x, y, z, p, bound2 } = cases.next(1 + case % 64);
-            coarse.clear();
-            super::super::coarse_distances(&p, &[x.clone(), y.clone(), z.clone()], &mut coarse);
+            let case_data = cases.next(1 + case % 64);
+            portable_coarse(&case_data, &mut coarse);
+            let Case { x, y, z, p, bound2 } = case_data;
             let query_len = NonZeroUsize::new(1).unwrap();
             super::super::collect_sorted(&coarse, bound2, query_len, &mut portable, &mut sorted);
             // SAFETY: checked above.
