@@ -200,6 +200,16 @@ pub fn evaluate_calibration(
     if o.modes.is_empty() || o.seeds.is_empty() || o.biases_m.is_empty() {
         return Err(setup("nothing to evaluate: give modes, seeds and biases"));
     }
+    crate::require_files(
+        std::slice::from_ref(&o.pipeline),
+        "--pipelines",
+        o.pipeline.parent().unwrap_or(Path::new("")),
+    )?;
+    crate::require_files(
+        std::slice::from_ref(&o.scene),
+        "--calibration-scene",
+        &o.scene,
+    )?;
     let base = Scene::load(&o.scene).map_err(setup)?;
     let has_target = base
         .objects
@@ -355,6 +365,13 @@ pub fn calibration_table(e: &CalibrationEvaluation) -> String {
         }
     }
     let m = &e.summary;
+    if m.failed == m.runs {
+        s.push_str(&format!(
+            "no results: all {} calibration runs failed, so there is no worst error\n",
+            m.runs
+        ));
+        return s;
+    }
     s.push_str(&format!(
         "error / sigma RMS: rotation {:.2}, origin {:.2}, offset {:.2}; within 0.01 deg and 1 mm: {} of {}\n",
         m.rms_rotation_z,

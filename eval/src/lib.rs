@@ -172,6 +172,32 @@ pub(crate) fn setup(e: impl std::fmt::Display) -> EvalError {
     EvalError::Setup(e.to_string())
 }
 
+/// An error naming every file of `files` that is missing, where it was looked for (relative
+/// paths from the working directory) and which option moves the search: started outside the
+/// repository, every scene would otherwise fail alone.
+pub(crate) fn require_files(
+    files: &[PathBuf],
+    option: &str,
+    given: &Path,
+) -> Result<(), EvalError> {
+    let mut missing: Vec<String> = vec![];
+    for f in files {
+        let shown = f.display().to_string();
+        if !f.is_file() && !missing.contains(&shown) {
+            missing.push(shown);
+        }
+    }
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let cwd = std::env::current_dir().map_or("?".into(), |d| d.display().to_string());
+    Err(setup(format!(
+        "{option} {}: not found: {} (relative to the working directory {cwd}); start bedscan in the repository's root or give {option} with the path of the repository's pipelines/ directory",
+        given.display(),
+        missing.join(", ")
+    )))
+}
+
 fn scene_file(kind: &str) -> Result<&'static str, EvalError> {
     Ok(match kind {
         "light" => "bay-light-truck.yaml",
@@ -264,9 +290,17 @@ pub fn evaluate(
             "nothing to evaluate: give at least one truck type and a count > 0",
         ));
     }
+    let mut needed = vec![];
     for t in &o.trucks {
-        scene_file(t)?;
+        needed.push(Path::new("scenes").join(scene_file(t)?));
+        needed.push(PathBuf::from(truck_pipeline(t)));
     }
+    if o.calibration == CalibrationSource::Pipeline {
+        needed.push(PathBuf::from("scenes/bay-calibration.yaml"));
+        needed.push(PathBuf::from("calibrate.yaml"));
+    }
+    let needed: Vec<PathBuf> = needed.iter().map(|f| o.pipelines_dir.join(f)).collect();
+    require_files(&needed, "--pipelines", &o.pipelines_dir)?;
     if o.calibration == CalibrationSource::Pipeline && registry.get("calibrate_321").is_none() {
         return Err(setup(
             "the calibrate_321 stage is not built in: use --calibration truth",
@@ -633,6 +667,13 @@ pub fn comparison_table(e: &Evaluation) -> String {
     };
     for seg in &e.segmenters {
         let m = &seg.summary;
+        if m.failed == m.scenes {
+            s.push_str(&format!(
+                "{:<28} | no results ({} of {} failed)\n",
+                seg.segmenter, m.failed, m.scenes
+            ));
+            continue;
+        }
         s.push_str(&row(
             &seg.segmenter,
             m.worst,
@@ -644,6 +685,9 @@ pub fn comparison_table(e: &Evaluation) -> String {
     let base = &first.summary;
     for seg in &e.segmenters[1..] {
         let m = &seg.summary;
+        if m.failed == m.scenes || base.failed == base.scenes {
+            continue; // no ratio of or to nothing
+        }
         let ratio = |a: [f64; 5], b: [f64; 5]| std::array::from_fn(|k| a[k] / b[k]);
         s.push_str(&row(
             &format!("{} / {}", seg.segmenter, first.segmenter),
@@ -694,6 +738,13 @@ fn segmenter_table(e: &SegmenterEvaluation) -> String {
         }
     }
     let sm = &e.summary;
+    if sm.failed == sm.scenes {
+        s.push_str(&format!(
+            "no results: none of the {} scenes gave a measurement, so there is no worst or mean error\n",
+            sm.scenes
+        ));
+        return s;
+    }
     s.push_str(&format!(
         "worst error: length {:.1} mm, width {:.1} mm, height {:.1} mm, A {:.1} mm, omega {:.3} deg\n",
         sm.worst[0], sm.worst[1], sm.worst[2], sm.worst[3], sm.worst[4]
@@ -713,4 +764,94 @@ fn segmenter_table(e: &SegmenterEvaluation) -> String {
     }
     s.push_str(&format!("scenes: {}, failed: {}\n", sm.scenes, sm.failed));
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options(pipelines_dir: PathBuf) -> EvalOptions {
+        EvalOptions {
+            count: 2,
+            seed: 1,
+            trucks: vec!["light".into()],
+            bias_m: 0.0,
+            sigma_m: 0.012,
+            dust_fraction: 0.01,
+            max_yaw_deg: 5.0,
+            max_offset_m: [0.5, 1.0],
+            calibration: CalibrationSource::Pipeline,
+            pipelines_dir,
+            truck_sets: vec![],
+            segmenters: vec![],
+            plugin_dirs: vec![],
+            plugin_sets: vec![],
+        }
+    }
+
+    #[test]
+    fn a_wrong_pipelines_dir_says_where_it_looked() {
+        let dir = tempfile::tempdir().unwrap();
+        let nowhere = dir.path().join("nowhere");
+        let registry = Registry::new();
+        let e = evaluate(&options(nowhere.clone()), &registry, dir.path())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with(&format!("--pipelines {}: not found: ", nowhere.display())),
+            "{e}"
+        );
+        for file in [
+            "scenes/bay-light-truck.yaml",
+            "trucks/light.yaml",
+            "calibrate.yaml",
+        ] {
+            assert!(
+                e.contains(&nowhere.join(file).display().to_string()),
+                "{file}: {e}"
+            );
+        }
+        assert!(e.contains("give --pipelines"), "{e}");
+    }
+
+    #[test]
+    fn a_summary_over_no_results_says_there_are_none() {
+        let failed = SceneResult {
+            index: 0,
+            truck: "light".into(),
+            mode: "25hz-0.25deg".into(),
+            yaw_deg: 0.0,
+            offset_m: [0.0; 2],
+            truth: BedFigures::default(),
+            measurement: None,
+            error: Some("calibration pipeline: no plane".into()),
+            abs_errors: None,
+            z: None,
+            calibration: None,
+        };
+        let seg = |name: &str| SegmenterEvaluation {
+            segmenter: name.into(),
+            plugin_path: None,
+            summary: summarise(std::slice::from_ref(&failed)),
+            results: vec![failed.clone()],
+        };
+        let e = Evaluation {
+            calibration: CalibrationSource::Pipeline,
+            bias_m: 0.0,
+            sigma_m: 0.012,
+            dust_fraction: 0.01,
+            segmenters: vec![seg("builtin"), seg("bands")],
+        };
+        let text = table(&e);
+        assert!(!text.contains("worst error"), "{text}");
+        assert!(
+            text.contains("no results: none of the 1 scenes gave a measurement"),
+            "{text}"
+        );
+        assert!(text.contains("no results (1 of 1 failed)"), "{text}");
+        assert!(
+            !text.contains("NaN") && !text.contains(" / builtin"),
+            "{text}"
+        );
+    }
 }
