@@ -11,6 +11,7 @@
 //! beam time t_i = t_scan + time_offset + i dt.
 
 pub mod error;
+pub mod footprint;
 pub mod scene;
 pub mod shape;
 pub mod simulate;

@@ -14,6 +14,7 @@ use bedscan_pipeline::calibration::Rows4;
 use serde::{Deserialize, Serialize};
 
 use crate::error::SimError;
+pub use crate::footprint::BeamModel;
 use crate::truck::Truck;
 
 /// A simulated recording: one sweep of the platform over a static scene.
@@ -38,6 +39,9 @@ pub struct Scene {
     /// Range errors of the scanner.
     #[serde(default)]
     pub range: RangeModel,
+    /// The beam: thin (default) or a spot that grows with range (docs/footprint.md).
+    #[serde(default)]
+    pub beam: BeamModel,
     /// What stands in the bay.
     pub objects: Vec<Object>,
 }
@@ -664,6 +668,7 @@ impl Scene {
             r.dust_range_m[0],
             65.0,
         )?;
+        self.beam.validate()?;
         if self.objects.is_empty() {
             return Err(SimError::invalid("objects", "the scene is empty"));
         }
@@ -753,6 +758,7 @@ impl Scene {
             platform,
             mounting,
             range: RangeModel::default(),
+            beam: BeamModel::default(),
             objects: Vec::new(),
         }
     }
@@ -770,6 +776,10 @@ impl Scene {
     }
     pub fn with_range(mut self, range: RangeModel) -> Scene {
         self.range = range;
+        self
+    }
+    pub fn with_beam(mut self, beam: BeamModel) -> Scene {
+        self.beam = beam;
         self
     }
     pub fn with_object(mut self, object: Object) -> Scene {

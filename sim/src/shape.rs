@@ -73,6 +73,45 @@ impl Shape {
         }
     }
 
+    /// At a point `p` on the surface: the outward unit normal, which face it is on (an id
+    /// unique within the shape) and whether that face is flat (the footprint model groups a
+    /// spot's returns per face, and takes a shortcut on flat ones).
+    pub fn surface_at(&self, p: &Vector3<f64>) -> (Vector3<f64>, u8, bool) {
+        match self {
+            Shape::Plane { normal, .. } => (*normal, 0, true),
+            Shape::Box { centre, rows, half } => {
+                let q = rows * (p - centre);
+                // The face the point is nearest to (on it: at distance 0).
+                let k = (0..3)
+                    .max_by(|&a, &b| (q[a].abs() - half[a]).total_cmp(&(q[b].abs() - half[b])))
+                    .unwrap_or(0);
+                let sign = if q[k] >= 0.0 { 1.0 } else { -1.0 };
+                let normal = rows.row(k).transpose() * sign;
+                (normal, 2 * k as u8 + u8::from(sign > 0.0), true)
+            }
+            Shape::Cylinder {
+                centre,
+                rows,
+                radius,
+                half_length,
+            } => {
+                let l = rows * (p - centre);
+                let radial = (l.x * l.x + l.y * l.y).sqrt();
+                if l.z.abs() - half_length > radial - radius {
+                    let sign = if l.z >= 0.0 { 1.0 } else { -1.0 };
+                    (
+                        rows.row(2).transpose() * sign,
+                        1 + u8::from(sign > 0.0),
+                        true,
+                    )
+                } else {
+                    let n = rows.transpose() * Vector3::new(l.x, l.y, 0.0);
+                    (n.try_normalize(1e-12).unwrap_or_else(Vector3::x), 0, false)
+                }
+            }
+        }
+    }
+
     /// Signed distance of `p` from the surface: negative inside the solid, zero on it.
     pub fn signed_distance(&self, p: &Vector3<f64>) -> f64 {
         match self {
@@ -244,6 +283,24 @@ mod tests {
         let inside = Vector3::new(3.0, 1.0, 0.5);
         let exit = b.intersect(&inside, &d).unwrap();
         assert!(b.signed_distance(&(inside + d * exit)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn surface_normals_point_out_of_the_face_hit() {
+        let b = Shape::oriented_box(
+            Vector3::new(1.0, 2.0, 0.5),
+            rot_z(0.3),
+            Vector3::new(2.0, 0.4, 1.0),
+        );
+        let o = Vector3::new(1.0, 2.0, 5.0);
+        let t = b.intersect(&o, &-Vector3::z()).unwrap();
+        let (n, top, planar) = b.surface_at(&(o - Vector3::z() * t));
+        assert!((n - Vector3::z()).norm() < 1e-12 && planar);
+        let side = Vector3::new(1.0, 2.0, 0.5) + rot_z(0.3) * Vector3::new(0.0, -3.0, 0.0);
+        let d = (Vector3::new(1.0, 2.0, 0.5) - side).normalize();
+        let (n, face, _) = b.surface_at(&(side + d * b.intersect(&side, &d).unwrap()));
+        assert!((n - rot_z(0.3) * -Vector3::y()).norm() < 1e-9);
+        assert_ne!(face, top);
     }
 
     #[test]

@@ -20,6 +20,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
 use crate::error::SimError;
+use crate::footprint::Spot;
 use crate::scene::{Object, RssiChannel, Scene, TelegramEncoder};
 use crate::truth::{
     BedTruth, Counts, EncoderTruth, PlaneTruth, PlatformTruth, SensorTruth, TargetTruth, Truth,
@@ -117,6 +118,8 @@ struct Setup<'a> {
     theta_deg: Vec<f64>,
     period_us: u64,
     dt_s: f64,
+    /// The beam's spot (`None`: the thin beam).
+    spot: Option<Spot>,
 }
 
 /// What one telegram produced.
@@ -155,6 +158,7 @@ pub fn simulate(scene: &Scene) -> Result<Simulation, SimError> {
         theta_deg,
         period_us,
         dt_s: step_deg / 360.0 * period_us as f64 * 1e-6,
+        spot: Spot::new(&scene.beam),
         world,
     };
     let duration = scene.duration_s();
@@ -190,6 +194,7 @@ pub fn simulate(scene: &Scene) -> Result<Simulation, SimError> {
         counts.echoes += s.counts.echoes;
         counts.no_echo_out_of_range += s.counts.no_echo_out_of_range;
         counts.no_echo_dropout += s.counts.no_echo_dropout;
+        counts.no_echo_weak += s.counts.no_echo_weak;
         counts.dust += s.counts.dust;
         for (k, v) in s.counts.by_label {
             *counts.by_label.entry(k).or_default() += v;
@@ -235,6 +240,7 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
     };
     let mut dist = Vec::with_capacity(n);
     let mut rssi = Vec::with_capacity(n);
+    let mut sub_hits = Vec::new();
     for i in 0..n {
         let t = stamp_s + scene.sensor.time_offset_s + i as f64 * s.dt_s;
         let alpha = s.motion.alpha_deg(t);
@@ -249,6 +255,16 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
         let gauss: f64 = rng.sample(StandardNormal);
         let hit = s.world.cast(&origin, &dir);
         let true_range = hit.map_or(f64::NAN, |(d, _)| d);
+        // What the scanner detects: the nearest surface for a thin beam; with a spot, the
+        // first echo of its sub-rays strong enough to trigger (the spot's scan-plane normal
+        // is the platform's radial direction, perpendicular to every beam).
+        let echo = match &s.spot {
+            None => hit,
+            Some(spot) => {
+                let across = s.rot * Vector3::new(ca, sa, 0.0);
+                spot.echo(&s.world, &origin, &dir, &across, &mut sub_hits)
+            }
+        };
         let (mut raw, mut value, mut label, mut object) = (0u16, 0u16, 0u8, u16::MAX);
         if u_drop < range.dropout_fraction {
             out.counts.no_echo_dropout += 1;
@@ -263,7 +279,7 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
                 label = labels::NOISE;
                 out.counts.dust += 1;
             } else if let Some((d, p)) =
-                hit.filter(|(d, _)| *d <= range.max_range_m && *d >= range.min_range_m)
+                echo.filter(|(d, _)| *d <= range.max_range_m && *d >= range.min_range_m)
             {
                 let measured = d + range.bias_at(s.theta_deg[i]) + range.sigma_m * gauss;
                 raw = quantise_mm(measured);
@@ -275,6 +291,8 @@ fn simulate_scan(s: &Setup, k: usize) -> Result<ScanOut, SimError> {
                     .by_label
                     .entry(labels::name(label).unwrap_or("other").to_string())
                     .or_default() += 1;
+            } else if echo.is_none() && hit.is_some() {
+                out.counts.no_echo_weak += 1;
             } else {
                 out.counts.no_echo_out_of_range += 1;
             }

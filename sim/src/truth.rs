@@ -113,10 +113,18 @@ pub struct Counts {
     pub no_echo_out_of_range: usize,
     /// Raw range 0 from the random dropout.
     pub no_echo_dropout: usize,
+    /// Raw range 0 because no echo of the beam's spot was strong enough to trigger (footprint
+    /// model only).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub no_echo_weak: usize,
     /// Echoes from dust.
     pub dust: usize,
     /// Echoes from surfaces, by label name.
     pub by_label: BTreeMap<String, usize>,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 /// A calibration plane `normal . p = offset_m`, normal toward the sensor.
