@@ -62,8 +62,17 @@ fn one() -> u32 {
 
 impl Calibration {
     /// A calibration from `world_from_rotation` alone (inverse computed, no range offset).
+    ///
+    /// `m` is meant to be a rigid motion; its inverse is the rigid one (R^T, -R^T t), so a
+    /// matrix that is not rigid gives a calibration that fails [`Calibration::check`]:
+    /// `save` refuses to write it and `load` to read it, rather than a silent stand-in.
     pub fn from_world_from_rotation(m: Matrix4<f64>) -> Self {
-        let inv = m.try_inverse().unwrap_or_else(Matrix4::identity);
+        let rotation_t = m.fixed_view::<3, 3>(0, 0).transpose();
+        let translation = m.fixed_view::<3, 1>(0, 3).into_owned();
+        let mut inv = Matrix4::identity();
+        inv.fixed_view_mut::<3, 3>(0, 0).copy_from(&rotation_t);
+        inv.fixed_view_mut::<3, 1>(0, 3)
+            .copy_from(&(-(rotation_t * translation)));
         Calibration {
             version: 1,
             world_from_rotation: to_rows(&m),
@@ -140,8 +149,15 @@ impl Calibration {
         Ok(())
     }
 
-    /// Writes the calibration as YAML, atomically.
+    /// Writes the calibration as YAML, atomically. A calibration that fails
+    /// [`Calibration::check`] is refused, so no file is written that `load` would reject.
     pub fn save(&self, path: &Path) -> Result<(), StageError> {
+        self.check().map_err(|m| {
+            StageError::file(
+                path,
+                format!("refusing to write an invalid calibration: {m}"),
+            )
+        })?;
         let text = serde_yaml_ng::to_string(self).map_err(|e| StageError::file(path, e))?;
         let text =
             format!("# bedscan calibration: p_W = world_from_rotation * p_R, metres\n{text}");
@@ -181,8 +197,41 @@ mod tests {
         assert!((back.world_from_rotation() - m).abs().max() < 1e-12);
         let mut bad = cal.clone();
         bad.world_from_rotation[0][0] = 2.0;
-        bad.save(&p).unwrap();
+        let e = bad.save(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("refusing") && e.contains("world_from_rotation"),
+            "{e}"
+        );
+        // The good file is still there: a refused save does not touch it.
+        assert!(
+            (Calibration::load(&p).unwrap().world_from_rotation() - m)
+                .abs()
+                .max()
+                < 1e-12
+        );
+        // A hand-edited file that is not rigid is refused on load, naming the matrix and file.
+        let text = std::fs::read_to_string(&p)
+            .unwrap()
+            .replacen("- 1.0", "- 2.0", 1);
+        std::fs::write(&p, text).unwrap();
         let e = Calibration::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("cal.yaml") && e.contains("world_from_rotation: the rotation part"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_singular_matrix_is_not_replaced_by_the_identity() {
+        let mut m = Matrix4::identity();
+        m[(2, 2)] = 0.0; // singular: flattens z
+        let cal = Calibration::from_world_from_rotation(m);
+        let e = cal.check().unwrap_err();
         assert!(e.contains("world_from_rotation"), "{e}");
+        assert!(cal.rotation_from_world() != Matrix4::identity());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("cal.yaml");
+        assert!(cal.save(&p).is_err());
+        assert!(!p.exists(), "a refused calibration left a file");
     }
 }
