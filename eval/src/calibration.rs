@@ -268,7 +268,7 @@ pub fn evaluate_calibration(
         }
     }
     let ok: Vec<&CalibrationRun> = runs.iter().filter(|r| r.error.is_none()).collect();
-    let worst = |f: &dyn Fn(&CalibrationRun) -> f64| ok.iter().map(|r| f(r)).fold(0.0, f64::max);
+    let worst = |f: &dyn Fn(&CalibrationRun) -> f64| crate::worst_of(ok.iter().map(|r| f(r)));
     let rms = |f: &dyn Fn(&CalibrationRun) -> f64| {
         (ok.iter().map(|r| f(r).powi(2)).sum::<f64>() / ok.len().max(1) as f64).sqrt()
     };

@@ -398,9 +398,21 @@ pub fn evaluate(
     })
 }
 
+/// The largest value, 0 for none; NaN if any value is NaN. `f64::max` would drop a NaN (a
+/// missing sigma or a failed figure) and let a worst case or an honesty check pass unseen.
+pub(crate) fn worst_of(values: impl IntoIterator<Item = f64>) -> f64 {
+    values.into_iter().fold(0.0, |worst, v| {
+        if v.is_nan() || worst.is_nan() {
+            f64::NAN
+        } else {
+            worst.max(v)
+        }
+    })
+}
+
 fn summarise(results: &[SceneResult]) -> Summary {
     let ok: Vec<[f64; 5]> = results.iter().filter_map(|r| r.abs_errors).collect();
-    let worst = std::array::from_fn(|k| ok.iter().map(|e| e[k]).fold(0.0, f64::max));
+    let worst = std::array::from_fn(|k| worst_of(ok.iter().map(|e| e[k])));
     let mean =
         std::array::from_fn(|k| ok.iter().map(|e| e[k]).sum::<f64>() / ok.len().max(1) as f64);
     let rms = |values: &[f64]| {
@@ -853,5 +865,14 @@ mod tests {
             !text.contains("NaN") && !text.contains(" / builtin"),
             "{text}"
         );
+    }
+
+    #[test]
+    fn a_nan_is_the_worst_case_not_dropped() {
+        assert_eq!(worst_of([]), 0.0);
+        assert_eq!(worst_of([0.5, 2.0, 1.0]), 2.0);
+        assert!(worst_of([0.5, f64::NAN, 1.0]).is_nan());
+        assert!(worst_of([f64::NAN, 3.0]).is_nan());
+        assert_eq!(worst_of([f64::INFINITY, 1.0]), f64::INFINITY);
     }
 }

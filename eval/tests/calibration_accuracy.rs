@@ -96,7 +96,7 @@ fn full_sweep(scene: &str, bias_slope_m_per_deg: f64) -> CalibrationEvaluation {
     )
 }
 
-/// The limits: rotation 0.02 deg, origin 2 mm, range offset 1 mm.
+/// The calibration accuracy targets: rotation 0.02 deg, origin 2 mm, range offset 1 mm.
 fn assert_within_limits(e: &CalibrationEvaluation) {
     let s = &e.summary;
     assert!(
