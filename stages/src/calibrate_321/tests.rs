@@ -134,7 +134,7 @@ fn from_rows_value(v: &Value) -> Matrix4<f64> {
     bedscan_pipeline::calibration::from_rows(&rows)
 }
 
-/// The limits on a few seeds of both modes, with and without a 20 mm bias (the full
+/// The calibration accuracy targets (rotation 0.02 deg, origin 2 mm, range offset 1 mm) on a few seeds of both modes, with and without a 20 mm bias (the full
 /// sweep with more seeds is `accuracy_sweep`, ignored by default).
 #[test]
 fn synthetic_sweeps_meet_the_accuracy_targets() {
