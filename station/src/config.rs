@@ -11,7 +11,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use bedscan_pipeline::config::{did_you_mean, ConfigError, ConfigErrors, Pipeline};
+use bedscan_pipeline::config::{ConfigError, ConfigErrors, Pipeline};
 use bedscan_pipeline::yaml::{self, Mark, Node};
 use bedscan_pipeline::Registry;
 use serde::Deserialize;
@@ -189,38 +189,21 @@ pub struct StationConfig {
     pub modbus: Option<ModbusSettings>,
 }
 
-const TOP_KEYS: &[&str] = &[
-    "listen",
-    "scanner",
-    "calibration",
-    "calibration_max_age_days",
-    "trucks",
-    "params",
-    "sweep",
-    "platform",
-    "archive",
-    "modbus",
-];
-
 impl StationConfig {
     /// Reads and checks a station file (not the truck pipelines: see [`Self::check_trucks`]).
     pub fn load(path: &Path) -> Result<StationConfig, ConfigErrors> {
         let root = yaml::parse_file(path).map_err(|e| ConfigError::new(&e.mark, e.message))?;
-        let file: StationFile =
-            yaml::from_node(&root).map_err(|e| {
-                let mark = e.mark.clone().unwrap_or_else(|| root.mark.clone());
-                let mut err = ConfigError::new(&mark, e.message.clone());
-                if let Some(key) = e
-                    .message
-                    .strip_prefix("unknown field `")
-                    .and_then(|r| r.split('`').next())
-                {
-                    err.help = Some(did_you_mean(key, TOP_KEYS.iter().copied()).unwrap_or_else(
-                        || "see docs/station.md for the keys of a station file".into(),
-                    ));
-                }
-                ConfigErrors::from(err)
-            })?;
+        let file: StationFile = yaml::from_node(&root).map_err(|e| {
+            let mark = e.mark.clone().unwrap_or_else(|| root.mark.clone());
+            let mut err = ConfigError::new(&mark, e.message.clone());
+            // An unknown field's help is the nearest field of the map it is in.
+            err.help = e.help.clone().or_else(|| {
+                e.message
+                    .starts_with("unknown field `")
+                    .then(|| "see docs/station.md for the keys of a station file".into())
+            });
+            ConfigErrors::from(err)
+        })?;
         let dir = path
             .parent()
             .filter(|d| !d.as_os_str().is_empty())
@@ -598,6 +581,11 @@ mod tests {
         let e = StationConfig::load(&write(dir.path(), "s.yaml", &bad)).unwrap_err();
         assert_eq!(e.0[0].line_col(), Some((7, 1)), "{e}");
         assert!(e.to_string().contains("did you mean `archive`"), "{e}");
+
+        // A misspelled key inside a block gets the nearest key of that block.
+        let bad = GOOD.replace("dialect: cola-b", "dialekt: cola-b");
+        let e = StationConfig::load(&write(dir.path(), "s.yaml", &bad)).unwrap_err();
+        assert!(e.to_string().contains("did you mean `dialect`"), "{e}");
 
         let bad = GOOD.replace("dialect: cola-b", "dialect: cola-c");
         let e = StationConfig::load(&write(dir.path(), "s.yaml", &bad)).unwrap_err();
