@@ -342,7 +342,7 @@ impl Station {
     /// The station's health: scanner connection, calibration file and age, busy or not.
     pub fn health(&self) -> serde_json::Value {
         let config = &self.shared.config;
-        let (scanner, current, count, next_id, latest_done) = {
+        let (scanner, current, count, next_id, latest_done, latest_final) = {
             let st = self.shared.lock();
             let current = st
                 .current
@@ -354,16 +354,24 @@ impl Station {
                 .rev()
                 .find(|r| r.status == Status::Done)
                 .cloned();
+            let latest_final = st
+                .records
+                .values()
+                .rev()
+                .find(|r| r.status.is_final())
+                .cloned();
             (
                 st.scanner.clone(),
                 current,
                 st.records.len(),
                 st.next_id,
                 latest_done,
+                latest_final,
             )
         };
         let now = unix_now();
-        let calibration = calibration_health(config, now, latest_done.as_ref());
+        let calibration =
+            calibration_health(config, now, latest_done.as_ref(), latest_final.as_ref());
         let mut problems = vec![];
         if scanner.state == "retrying" {
             problems.push(format!(
@@ -421,11 +429,14 @@ impl Drop for Station {
     }
 }
 
-/// The calibration file, its age, and what the latest measurement's report said of it.
+/// The calibration file, its age, and what the latest measurement's report said of it
+/// (`latest`: the latest done; `latest_final`: the latest done or failed, whose ground check
+/// may have refused the calibration).
 fn calibration_health(
     config: &StationConfig,
     now: f64,
     latest: Option<&MeasurementRecord>,
+    latest_final: Option<&MeasurementRecord>,
 ) -> serde_json::Value {
     let path = &config.calibration;
     let modified = std::fs::metadata(path)
@@ -449,6 +460,21 @@ fn calibration_health(
         )),
         _ => None,
     };
+    // The truck pipeline's ground check (ground_check) compares every sweep's ground with the
+    // calibration: a failure ("recalibrate") or a warning on the latest measurement says the
+    // scanner moved since, however young the file is.
+    let problem = problem.or_else(|| {
+        let r = latest_final?;
+        let seen = match r.status {
+            Status::Failed => r.error.as_deref().filter(|e| e.contains("recalibrate")),
+            _ => r
+                .warnings
+                .iter()
+                .map(String::as_str)
+                .find(|w| w.contains("the calibration may be stale")),
+        }?;
+        Some(format!("measurement {}: {seen}", r.id))
+    });
     // What the truck pipeline reported about the calibration (its quality keys, e.g. a
     // ground-drift check), generically: any quality entry that names it.
     let reported = latest.and_then(|r| {

@@ -357,3 +357,46 @@ fn a_sweep_by_seconds_ends_on_the_scanner_clock() {
         r.sweep
     );
 }
+
+/// A scanner moved since the calibration (here: the calibration says it hangs 80 mm lower
+/// than it does): the truck pipeline's ground check fails the measurement with
+/// "recalibrate", and `/health` says so until a measurement passes the check again.
+#[test]
+fn a_moved_scanner_fails_the_ground_check_and_health_says_recalibrate() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cal = bedscan_pipeline::calibration::Calibration::load(&bay().calibration).unwrap();
+    let mut rows = cal.world_from_rotation;
+    rows[2][3] += 0.08;
+    let (offset, slope) = (cal.range_offset_m, cal.range_offset_slope_m_per_deg);
+    cal = bedscan_pipeline::calibration::Calibration::from_world_from_rotation(
+        bedscan_pipeline::calibration::from_rows(&rows),
+    );
+    cal.range_offset_m = offset;
+    cal.range_offset_slope_m_per_deg = slope;
+    let bumped = dir.path().join("bumped.yaml");
+    cal.save(&bumped).unwrap();
+    let file = station_file(dir.path(), UNTIL_ALPHA, "");
+    let text = std::fs::read_to_string(&file).unwrap().replace(
+        &bay().calibration.display().to_string(),
+        &bumped.display().to_string(),
+    );
+    std::fs::write(&file, text).unwrap();
+    let (station, _) = start(&file, FakeFaults::default());
+    let id = station.trigger("light").unwrap();
+    let r = wait_final(&station, id, false);
+    assert_eq!(r.status, Status::Failed, "{r:#?}");
+    assert!(
+        r.error.as_deref().unwrap().contains("recalibrate"),
+        "{r:#?}"
+    );
+    let h = station.health();
+    assert_eq!(h["status"], "degraded", "{h:#}");
+    assert!(
+        h["problems"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|p| p.as_str().unwrap().contains("recalibrate")),
+        "{h:#}"
+    );
+}
