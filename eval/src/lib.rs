@@ -49,6 +49,10 @@ pub struct EvalOptions {
     pub pipelines_dir: PathBuf,
     /// Extra `--set` overrides for the truck pipelines.
     pub truck_sets: Vec<String>,
+    /// Overrides of the simulated scenes (truck and calibration sweeps), `path.to.key=value`
+    /// with a YAML value, after this run's own settings: e.g. `beam.footprint=spot` runs every
+    /// sweep with the beam's footprint (docs/footprint.md).
+    pub scene_sets: Vec<String>,
     /// The segmenters to compare on the same recordings: `builtin` (the truck pipeline's own
     /// `segment_bed`) or the name of a segmenter plugin, which replaces the `segment` stage
     /// (`segment.type=plugin`) and gets the same options. Empty: `builtin` only.
@@ -125,6 +129,37 @@ pub struct SceneResult {
     pub z: Option<[f64; 5]>,
     /// The calibration the scene used against its sweep's truth (pipeline calibration only).
     pub calibration: Option<calibration::CalibrationErrors>,
+    /// Each wall's height against the truth: front, rear, left, right (when measured).
+    pub walls: Option<[WallResult; 4]>,
+}
+
+/// The four walls, in truth.json's `wall_heights_mm` order, under the names `bed_corners`
+/// reports them by (`quality.wall_heights`).
+pub const WALLS: [&str; 4] = ["front wall", "rear wall", "left wall", "right wall"];
+
+/// One wall's height: measured, true, the reported 1-sigma and the error in sigmas.
+#[derive(Clone, Debug, Serialize)]
+pub struct WallResult {
+    pub measured_mm: f64,
+    pub truth_mm: f64,
+    pub sigma_mm: f64,
+    /// measured - truth.
+    pub error_mm: f64,
+    /// error / sigma.
+    pub z: f64,
+}
+
+/// One wall over the scenes.
+#[derive(Clone, Debug, Serialize)]
+pub struct WallSummary {
+    pub wall: String,
+    /// Largest |error| and the mean |error|, mm.
+    pub worst_mm: f64,
+    pub mean_mm: f64,
+    /// Mean reported 1-sigma, mm.
+    pub mean_sigma_mm: f64,
+    /// RMS of error / sigma (about 1 when the sigma is honest).
+    pub z_rms: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -138,6 +173,8 @@ pub struct Summary {
     pub z_rms: [f64; 5],
     /// RMS over the scenes of the calibration's error / its reported sigma: rotation, origin.
     pub calibration_z_rms: Option<[f64; 2]>,
+    /// Each wall's height errors (empty when no scene reported wall heights).
+    pub walls: Vec<WallSummary>,
 }
 
 /// One segmenter's results on every scene.
@@ -251,7 +288,43 @@ fn bay_scene(
     set(&mut v, &["range", "bias_m"], o.bias_m.into());
     set(&mut v, &["range", "bias_slope_m_per_deg"], 0.0.into());
     set(&mut v, &["range", "dust_fraction"], o.dust_fraction.into());
+    for (path, value) in scene_overrides(&o.scene_sets)? {
+        let keys: Vec<&str> = path.split('.').collect();
+        set(&mut v, &keys, value);
+    }
     Ok(v)
+}
+
+/// `--scene-set path.to.key=value` as (path, YAML value).
+fn scene_overrides(sets: &[String]) -> Result<Vec<(String, Value)>, EvalError> {
+    sets.iter()
+        .map(|s| {
+            let (path, value) = s
+                .split_once('=')
+                .filter(|(p, _)| !p.is_empty())
+                .ok_or_else(|| {
+                    setup(format!(
+                        "--scene-set `{s}`: expected path.to.key=value, e.g. beam.footprint=spot"
+                    ))
+                })?;
+            let value: Value = serde_yaml_ng::from_str(value)
+                .map_err(|e| setup(format!("--scene-set `{s}`: the value is not YAML: {e}")))?;
+            Ok((path.to_string(), value))
+        })
+        .collect()
+}
+
+/// Every scene override applied to `file`, parsed as a scene: a bad key or value is one
+/// setup error naming the option, not a failure of every scene.
+fn check_scene_sets(o: &EvalOptions, file: &str) -> Result<(), EvalError> {
+    if o.scene_sets.is_empty() {
+        return Ok(());
+    }
+    let v = bay_scene(&o.pipelines_dir, file, o, "25hz-0.25deg", 0)?;
+    let text = serde_yaml_ng::to_string(&v).map_err(setup)?;
+    Scene::from_yaml_str_named(&text, file)
+        .map(|_| ())
+        .map_err(|e| setup(format!("--scene-set {}: {e}", o.scene_sets.join(" "))))
 }
 
 fn simulate_to(v: &Value, dir: &Path) -> Result<bedscan_sim::truth::Truth, String> {
@@ -301,6 +374,7 @@ pub fn evaluate(
     }
     let needed: Vec<PathBuf> = needed.iter().map(|f| o.pipelines_dir.join(f)).collect();
     require_files(&needed, "--pipelines", &o.pipelines_dir)?;
+    check_scene_sets(o, scene_file(&o.trucks[0])?)?;
     if o.calibration == CalibrationSource::Pipeline && registry.get("calibrate_321").is_none() {
         return Err(setup(
             "the calibrate_321 stage is not built in: use --calibration truth",
@@ -348,6 +422,7 @@ pub fn evaluate(
             abs_errors: None,
             z: None,
             calibration: None,
+            walls: None,
         };
         match prepare_scene(
             o, registry, work, index, &truck, mode, yaw_deg, offset_m, seed,
@@ -357,6 +432,7 @@ pub fn evaluate(
                     let result = measure_scene(o, registry, &prepared, sets).map(|m| {
                         let abs_errors = Some(abs_errors(&m.figures, &prepared.bed));
                         let z = Some(z_scores(&m, &prepared.bed));
+                        let walls = wall_results(&m, &prepared.wall_heights_mm);
                         SceneResult {
                             index,
                             truck: truck.clone(),
@@ -369,6 +445,7 @@ pub fn evaluate(
                             abs_errors,
                             z,
                             calibration: prepared.calibration.clone(),
+                            walls,
                         }
                     });
                     results.push(result.unwrap_or_else(|(truth, error)| failed(truth, error)));
@@ -436,6 +513,27 @@ fn summarise(results: &[SceneResult]) -> Summary {
                 .collect::<Vec<_>>()),
         ]
     });
+    let with_walls: Vec<&[WallResult; 4]> =
+        results.iter().filter_map(|r| r.walls.as_ref()).collect();
+    let walls = if with_walls.is_empty() {
+        vec![]
+    } else {
+        let n = with_walls.len() as f64;
+        WALLS
+            .iter()
+            .enumerate()
+            .map(|(k, name)| WallSummary {
+                wall: name.to_string(),
+                worst_mm: with_walls
+                    .iter()
+                    .map(|w| w[k].error_mm.abs())
+                    .fold(0.0, f64::max),
+                mean_mm: with_walls.iter().map(|w| w[k].error_mm.abs()).sum::<f64>() / n,
+                mean_sigma_mm: with_walls.iter().map(|w| w[k].sigma_mm).sum::<f64>() / n,
+                z_rms: rms(&with_walls.iter().map(|w| w[k].z).collect::<Vec<_>>()),
+            })
+            .collect()
+    };
     Summary {
         scenes: results.len(),
         failed: results.len() - ok.len(),
@@ -443,7 +541,32 @@ fn summarise(results: &[SceneResult]) -> Summary {
         mean,
         z_rms,
         calibration_z_rms,
+        walls,
     }
+}
+
+/// Each wall's height from the measurement's `quality.wall_heights` against the truth
+/// (`None` when the measurement does not report them).
+fn wall_results(m: &Measurement, truth_mm: &[f64; 4]) -> Option<[WallResult; 4]> {
+    let reported = m.quality.get("wall_heights")?;
+    let walls: Vec<WallResult> = WALLS
+        .iter()
+        .zip(truth_mm)
+        .map(|(name, &truth_mm)| {
+            let w = reported.get(*name)?;
+            let measured_mm = w.get("height_mm")?.as_f64()?;
+            let sigma_mm = w.get("sigma_mm")?.as_f64()?;
+            let error_mm = measured_mm - truth_mm;
+            Some(WallResult {
+                measured_mm,
+                truth_mm,
+                sigma_mm,
+                error_mm,
+                z: error_mm / sigma_mm,
+            })
+        })
+        .collect::<Option<_>>()?;
+    walls.try_into().ok()
 }
 
 /// (measured - truth) / 1-sigma: length, width, height, A (RMS over x, y, z), omega.
@@ -485,6 +608,8 @@ type SceneFailure = (Option<Box<BedFigures>>, String);
 struct PreparedScene {
     truck: String,
     bed: BedFigures,
+    /// True board heights: front, rear, left, right (mm).
+    wall_heights_mm: [f64; 4],
     calibration: Option<calibration::CalibrationErrors>,
     /// The `--set`s pointing the truck pipeline at the recording and the calibration.
     sets: Vec<String>,
@@ -533,12 +658,11 @@ fn prepare_scene(
         }
     }
     let truth = simulate_to(&v, &truck_dir).map_err(|e| fail(None, "simulate truck", &e))?;
-    let bed = truth
+    let bed_truth = truth
         .bed
         .as_ref()
-        .ok_or((None, "truth has no bed".to_string()))?
-        .figures
-        .clone();
+        .ok_or((None, "truth has no bed".to_string()))?;
+    let (bed, wall_heights_mm) = (bed_truth.figures.clone(), bed_truth.wall_heights_mm);
     let with_bed = || Some(Box::new(bed.clone()));
     // The calibration of the same bay, same scanner and bias.
     let cal_file = dir.join("calibration.yaml");
@@ -588,6 +712,7 @@ fn prepare_scene(
     Ok(PreparedScene {
         truck: truck.into(),
         bed,
+        wall_heights_mm,
         calibration: calibration_errors,
         sets,
     })
@@ -749,6 +874,24 @@ fn segmenter_table(e: &SegmenterEvaluation) -> String {
             )),
         }
     }
+    if e.results.iter().any(|r| r.walls.is_some()) {
+        s.push_str("  # wall height error mm (1-sigma mm): front, rear, left, right\n");
+        for r in &e.results {
+            if let Some(walls) = &r.walls {
+                let cells: Vec<String> = walls
+                    .iter()
+                    .map(|w| format!("{:>+6.1} ({:>4.1})", w.error_mm, w.sigma_mm))
+                    .collect();
+                s.push_str(&format!(
+                    "{:>3} {:<8} {:<12} | {}\n",
+                    r.index,
+                    r.truck,
+                    r.mode,
+                    cells.join("  ")
+                ));
+            }
+        }
+    }
     let sm = &e.summary;
     if sm.failed == sm.scenes {
         s.push_str(&format!(
@@ -769,6 +912,21 @@ fn segmenter_table(e: &SegmenterEvaluation) -> String {
         "error / sigma RMS: length {:.2}, width {:.2}, height {:.2}, A {:.2}, omega {:.2}\n",
         sm.z_rms[0], sm.z_rms[1], sm.z_rms[2], sm.z_rms[3], sm.z_rms[4]
     ));
+    if !sm.walls.is_empty() {
+        s.push_str("wall height  worst / mean error mm, mean 1-sigma mm, error / sigma RMS:");
+        for w in &sm.walls {
+            s.push_str(&format!(
+                " {} {:.1} / {:.1}, {:.1}, {:.2};",
+                w.wall.trim_end_matches(" wall"),
+                w.worst_mm,
+                w.mean_mm,
+                w.mean_sigma_mm,
+                w.z_rms
+            ));
+        }
+        s.pop();
+        s.push('\n');
+    }
     if let Some([rotation, origin]) = sm.calibration_z_rms {
         s.push_str(&format!(
             "calibration error / sigma RMS: rotation {rotation:.2}, origin {origin:.2}\n"
@@ -795,6 +953,7 @@ mod tests {
             calibration: CalibrationSource::Pipeline,
             pipelines_dir,
             truck_sets: vec![],
+            scene_sets: vec![],
             segmenters: vec![],
             plugin_dirs: vec![],
             plugin_sets: vec![],
@@ -827,6 +986,51 @@ mod tests {
     }
 
     #[test]
+    fn a_bad_scene_override_is_one_error_naming_it() {
+        let pipelines = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pipelines");
+        let dir = tempfile::tempdir().unwrap();
+        // Checked before any stage is needed: an empty registry will do.
+        for (set, says) in [
+            ("beam.footprnt=spot", "footprnt"),
+            ("beam.footprint=wide", "wide"),
+            ("beam.rings=0", "beam.rings"),
+            ("no-equals-sign", "path.to.key=value"),
+        ] {
+            let o = EvalOptions {
+                scene_sets: vec![set.into()],
+                ..options(pipelines.clone())
+            };
+            let e = evaluate(&o, &Registry::new(), dir.path())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("--scene-set") && e.contains(says), "{set}: {e}");
+        }
+    }
+
+    #[test]
+    fn wall_heights_are_compared_wall_by_wall() {
+        let quality = serde_json::json!({"wall_heights": {
+            "front wall": {"height_mm": 801.0, "sigma_mm": 0.5},
+            "rear wall": {"height_mm": 798.0, "sigma_mm": 1.0},
+            "left wall": {"height_mm": 800.0, "sigma_mm": 2.0},
+            "right wall": {"height_mm": 803.0, "sigma_mm": 1.5},
+        }});
+        let m = Measurement {
+            figures: BedFigures::default(),
+            repark: false,
+            sigma: BedFigures::default(),
+            source: String::new(),
+            quality,
+        };
+        let walls = wall_results(&m, &[800.0; 4]).unwrap();
+        let z: Vec<f64> = walls.iter().map(|w| w.z).collect();
+        assert_eq!(z, vec![2.0, -2.0, 0.0, 2.0]);
+        let mut no_walls = m.clone();
+        no_walls.quality = serde_json::json!({});
+        assert!(wall_results(&no_walls, &[800.0; 4]).is_none());
+    }
+
+    #[test]
     fn a_summary_over_no_results_says_there_are_none() {
         let failed = SceneResult {
             index: 0,
@@ -840,6 +1044,7 @@ mod tests {
             abs_errors: None,
             z: None,
             calibration: None,
+            walls: None,
         };
         let seg = |name: &str| SegmenterEvaluation {
             segmenter: name.into(),

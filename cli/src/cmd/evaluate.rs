@@ -56,6 +56,11 @@ pub struct Args {
     /// pipeline), e.g. `--set corners.repark_omega_deg=2` (repeatable).
     #[arg(long = "set")]
     pub sets: Vec<String>,
+    /// Override for every simulated scene (truck and calibration sweeps), `path.to.key=value`
+    /// (a YAML value), e.g. `--scene-set beam.footprint=spot` for the beam's footprint
+    /// (docs/footprint.md) (repeatable).
+    #[arg(long = "scene-set")]
+    pub scene_sets: Vec<String>,
     /// Evaluate the calibration pipeline alone: the calibration scene over `--seeds` seeds x
     /// both scanner modes x range bias 0 and `--bias-mm` (20 mm when 0), errors against the
     /// truth next to the reported 1-sigma.
@@ -106,6 +111,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         calibration,
         pipelines_dir: args.pipelines,
         truck_sets: args.sets,
+        scene_sets: args.scene_sets,
         segmenters: args.segmenter,
         plugin_dirs: bedscan_pipeline::plugin_host::search_dirs(),
         plugin_sets: vec![],

@@ -18,6 +18,7 @@ fn options(segmenters: &[&str], plugin_dirs: Vec<PathBuf>) -> EvalOptions {
         calibration: CalibrationSource::Truth,
         pipelines_dir: Path::new(env!("CARGO_MANIFEST_DIR")).join("../../pipelines"),
         truck_sets: vec![],
+        scene_sets: vec![],
         segmenters: segmenters.iter().map(|s| s.to_string()).collect(),
         plugin_dirs,
         // A test binary has no plugin worker (the `bedscan` command is its own).
