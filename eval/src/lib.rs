@@ -524,10 +524,7 @@ fn summarise(results: &[SceneResult]) -> Summary {
             .enumerate()
             .map(|(k, name)| WallSummary {
                 wall: name.to_string(),
-                worst_mm: with_walls
-                    .iter()
-                    .map(|w| w[k].error_mm.abs())
-                    .fold(0.0, f64::max),
+                worst_mm: worst_of(with_walls.iter().map(|w| w[k].error_mm.abs())),
                 mean_mm: with_walls.iter().map(|w| w[k].error_mm.abs()).sum::<f64>() / n,
                 mean_sigma_mm: with_walls.iter().map(|w| w[k].sigma_mm).sum::<f64>() / n,
                 z_rms: rms(&with_walls.iter().map(|w| w[k].z).collect::<Vec<_>>()),
