@@ -125,6 +125,12 @@ pub struct PointCloud {
     pub scan_index: Option<Column<u32>>,
     /// Index of the beam inside its telegram's channel.
     pub beam_index: Option<Column<u16>>,
+    /// Scan layer of a multi-layer scanner (MRS1000: 0..3, ascending elevation; the decode
+    /// summary lists each layer's elevation). `None` for a single-plane scanner.
+    pub layer: Option<Column<u8>>,
+    /// Echo (1..5: `DIST1`..`DIST5`) the point's range comes from, when the scanner sends
+    /// more than one echo or all echoes were asked for.
+    pub echo: Option<Column<u8>>,
     /// Classification (see [`crate::labels`]).
     pub label: Option<Column<u8>>,
     /// Plane a point was assigned to by `ransac_planes`: 0 none, k the k-th plane (1-based).
@@ -150,6 +156,8 @@ impl PointCloud {
             range_m: None,
             scan_index: None,
             beam_index: None,
+            layer: None,
+            echo: None,
             label: None,
             plane_id: None,
         }
@@ -195,6 +203,8 @@ impl PointCloud {
             ("range_m", self.range_m.as_ref().map(|c| c.len())),
             ("scan_index", self.scan_index.as_ref().map(|c| c.len())),
             ("beam_index", self.beam_index.as_ref().map(|c| c.len())),
+            ("layer", self.layer.as_ref().map(|c| c.len())),
+            ("echo", self.echo.as_ref().map(|c| c.len())),
             ("label", self.label.as_ref().map(|c| c.len())),
             ("plane_id", self.plane_id.as_ref().map(|c| c.len())),
         ];
@@ -296,6 +306,8 @@ impl PointCloud {
             range_m: gather_opt(&self.range_m, indices),
             scan_index: gather_opt(&self.scan_index, indices),
             beam_index: gather_opt(&self.beam_index, indices),
+            layer: gather_opt(&self.layer, indices),
+            echo: gather_opt(&self.echo, indices),
             label: gather_opt(&self.label, indices),
             plane_id: gather_opt(&self.plane_id, indices),
         }
@@ -337,6 +349,8 @@ impl PointCloud {
             beam_index: _,
             label: _,
             plane_id: _,
+            layer: _,
+            echo: _,
         } = PointCloud::from_xyz(frame, vec![], vec![], vec![]);
         let xyz = |get: fn(&PointCloud) -> &Column<f32>| {
             column(parts, |p| Some(get(p))).unwrap_or_else(|| Vec::new().into())
@@ -355,6 +369,8 @@ impl PointCloud {
             beam_index: column(parts, |p| p.beam_index.as_ref()),
             label: column(parts, |p| p.label.as_ref()),
             plane_id: column(parts, |p| p.plane_id.as_ref()),
+            layer: column(parts, |p| p.layer.as_ref()),
+            echo: column(parts, |p| p.echo.as_ref()),
         }
     }
 

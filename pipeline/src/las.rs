@@ -12,6 +12,7 @@
 //! | scan_index       | Point Source ID (low 16 bits) and extra bytes `scan_index` (u32) |
 //! | alpha_deg, beam_angle_deg, range_m | extra bytes (f32)                    |
 //! | beam_index, plane_id | extra bytes (u16)                                  |
+//! | layer, echo      | extra bytes (u8): scan layer (multi-layer scanners), echo 1..5 |
 //!
 //! Extra bytes are described by an Extra Bytes VLR (user "LASF_Spec", record 4, one 192-byte
 //! typed, named descriptor per field as in LAS 1.4 R15 §2.6), so CloudCompare and PDAL show
@@ -45,6 +46,7 @@ const BEDSCAN_RECORD: u16 = 1;
 /// Extra bytes data types (LAS 1.4 R15 table 24).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ExtraType {
+    U8 = 1,
     U16 = 3,
     U32 = 5,
     F32 = 9,
@@ -53,12 +55,14 @@ pub enum ExtraType {
 impl ExtraType {
     fn size(self) -> usize {
         match self {
+            ExtraType::U8 => 1,
             ExtraType::U16 => 2,
             ExtraType::U32 | ExtraType::F32 => 4,
         }
     }
     fn from_code(code: u8) -> Option<Self> {
         match code {
+            1 => Some(ExtraType::U8),
             3 => Some(ExtraType::U16),
             5 => Some(ExtraType::U32),
             9 => Some(ExtraType::F32),
@@ -89,6 +93,8 @@ const EXTRA: &[(&str, ExtraType, &str)] = &[
     ("scan_index", ExtraType::U32, "scan telegram index"),
     ("beam_index", ExtraType::U16, "beam index in its telegram"),
     ("plane_id", ExtraType::U16, "RANSAC plane, 0 = none"),
+    ("layer", ExtraType::U8, "scan layer, 0 = lowest"),
+    ("echo", ExtraType::U8, "echo 1..5 (DIST1..DIST5)"),
 ];
 
 /// Encodes one Extra Bytes descriptor (R15 layout: reserved[2], data_type, options, name[32],
@@ -151,6 +157,8 @@ fn present(cloud: &PointCloud) -> Vec<(&'static str, ExtraType, &'static str)> {
             "scan_index" => cloud.scan_index.is_some(),
             "beam_index" => cloud.beam_index.is_some(),
             "plane_id" => cloud.plane_id.is_some(),
+            "layer" => cloud.layer.is_some(),
+            "echo" => cloud.echo.is_some(),
             _ => false,
         })
         .collect()
@@ -257,6 +265,8 @@ pub fn stage_las(path: &Path, cloud: &PointCloud) -> Result<StagedFile, StageErr
                     "plane_id" => {
                         b.extend(cloud.plane_id.as_ref().map_or(0, |c| c[i]).to_le_bytes())
                     }
+                    "layer" => b.push(cloud.layer.as_ref().map_or(0, |c| c[i])),
+                    "echo" => b.push(cloud.echo.as_ref().map_or(0, |c| c[i])),
                     _ => {}
                 }
             }
@@ -423,6 +433,21 @@ pub fn read_las(path: &Path) -> Result<PointCloud, StageError> {
     }
     if let Some(at) = field("plane_id", ExtraType::U16)? {
         cloud.plane_id = u16s(at);
+    }
+    let u8s = |at| {
+        Some(
+            column(at, 1)
+                .into_iter()
+                .map(|b| b[0])
+                .collect::<Vec<_>>()
+                .into(),
+        )
+    };
+    if let Some(at) = field("layer", ExtraType::U8)? {
+        cloud.layer = u8s(at);
+    }
+    if let Some(at) = field("echo", ExtraType::U8)? {
+        cloud.echo = u8s(at);
     }
     cloud
         .check_lengths()

@@ -16,6 +16,12 @@ pub struct ScanInfo {
     pub beam_dt_s: f64,
     /// Encoder 0 position, unwrapped ticks (`None`: no encoder block).
     pub encoder_ticks: Option<i64>,
+    /// Scan layer of the telegram (0 for a single-plane scanner; multi-layer scanners send
+    /// one telegram per layer, numbered by ascending elevation).
+    pub layer: u8,
+    /// Elevation of the telegram's beams above the scan plane y0-z0, toward +x0, degrees
+    /// (frames.md "Multi-layer scanners"): 0 for a single-plane scanner.
+    pub elevation_deg: f64,
 }
 
 /// Every scan telegram of a capture, in stream order.

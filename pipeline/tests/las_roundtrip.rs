@@ -47,6 +47,8 @@ fn full_cloud(n: usize) -> PointCloud {
             .into(),
     );
     c.plane_id = Some((0..n).map(|i| (i % 7) as u16).collect::<Vec<_>>().into());
+    c.layer = Some((0..n).map(|i| (i % 4) as u8).collect::<Vec<_>>().into());
+    c.echo = Some((0..n).map(|i| (1 + i % 5) as u8).collect::<Vec<_>>().into());
     c
 }
 
@@ -70,6 +72,8 @@ fn assert_same(a: &PointCloud, b: &PointCloud) {
     assert_eq!(a.beam_index, b.beam_index);
     assert_eq!(a.label, b.label);
     assert_eq!(a.plane_id, b.plane_id);
+    assert_eq!(a.layer, b.layer);
+    assert_eq!(a.echo, b.echo);
 }
 
 #[test]
@@ -100,6 +104,7 @@ fn only_present_columns_come_back() {
     assert_eq!(back.frame, Frame::World);
     assert!(back.intensity.is_none() && back.time_s.is_none() && back.label.is_none());
     assert!(back.alpha_deg.is_none() && back.scan_index.is_none() && back.plane_id.is_none());
+    assert!(back.layer.is_none() && back.echo.is_none());
     // An empty cloud is a valid file too.
     let empty = PointCloud::from_xyz(Frame::Lidar, vec![], vec![], vec![]);
     las::write_las(&dir.path().join("e.las"), &empty).unwrap();
@@ -127,8 +132,8 @@ fn header_and_extra_bytes_vlr_are_per_spec() {
     let record_len = u16_at(105) as usize;
     assert_eq!(
         record_len,
-        30 + 4 + 4 + 4 + 4 + 2 + 2,
-        "format 6 + 20 extra bytes"
+        30 + 4 + 4 + 4 + 4 + 2 + 2 + 1 + 1,
+        "format 6 + 22 extra bytes"
     );
     assert_eq!(
         (f64_at(131), f64_at(139), f64_at(147)),
@@ -159,7 +164,7 @@ fn header_and_extra_bytes_vlr_are_per_spec() {
         at += 54 + len;
     }
     let d = descriptors.expect("an Extra Bytes VLR (LASF_Spec, 4)");
-    assert_eq!(d.len(), 6 * DESCRIPTOR_LEN);
+    assert_eq!(d.len(), 8 * DESCRIPTOR_LEN);
     let expect = [
         ("alpha_deg", 9u8),
         ("beam_angle_deg", 9),
@@ -167,6 +172,8 @@ fn header_and_extra_bytes_vlr_are_per_spec() {
         ("scan_index", 5),
         ("beam_index", 3),
         ("plane_id", 3),
+        ("layer", 1),
+        ("echo", 1),
     ];
     for (k, (name, ty)) in expect.iter().enumerate() {
         let e = &d[k * DESCRIPTOR_LEN..(k + 1) * DESCRIPTOR_LEN];
@@ -206,7 +213,10 @@ fn header_and_extra_bytes_vlr_are_per_spec() {
     // And the library parser agrees with the hand decoding.
     let parsed = las::parse_descriptors(&d).unwrap();
     let offsets: Vec<usize> = parsed.iter().map(|f| f.offset).collect();
-    assert_eq!(offsets, vec![0, 4, 8, 12, 16, 18]);
+    assert_eq!(offsets, vec![0, 4, 8, 12, 16, 18, 20, 21]);
+    // The layer and echo bytes of the first point, at their offsets.
+    assert_eq!(b[first + 30 + 20], cloud.layer.as_ref().unwrap()[0]);
+    assert_eq!(b[first + 30 + 21], cloud.echo.as_ref().unwrap()[0]);
 }
 
 #[test]

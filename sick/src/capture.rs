@@ -1,8 +1,8 @@
-//! A whole recording: a raw byte stream as received from the scanner (either dialect,
-//! detected per frame), or the `.pcapng.json` wrapper of sick_scan_xd (shared data
-//! SOURCES.md). Frames are split sequentially, decoded in parallel, then walked in order to
-//! drop retransmitted duplicates, count other telegrams and counter gaps, and unwrap the u32
-//! stamps and u16 counters (frames.md "Time line").
+//! A whole recording, frame level: the scanner's byte stream (from any container, see
+//! [`crate::container`]) split into frames, decoded in parallel, then walked in order to
+//! drop retransmitted duplicates, count other telegrams and counter gaps, keep what the
+//! start-up answers say about the device, and unwrap the u32 stamps and u16 counters
+//! (frames.md "Time line").
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -10,8 +10,11 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::container::{self, Connection, Container, Ignored, Places, Stream};
+use crate::device::DeviceAnswers;
+
 use crate::error::{CaptureError, DecodeError, FrameError};
-use crate::frame::{decode_framed, split_stream, Piece, Telegram};
+use crate::frame::{answer_strings, decode_framed, split_stream, Piece, Telegram};
 use crate::telegram::{Dialect, ScanData};
 
 /// What to do with a bad telegram.
@@ -83,6 +86,10 @@ pub struct DecodeStats {
     pub dropped: u64,
     /// Bytes in bad pieces.
     pub bytes_dropped: u64,
+    /// White space between frames (a CoLa-A text log's line breaks): not an error.
+    pub separator_bytes: u64,
+    /// Line breaks among them.
+    pub separator_line_breaks: u64,
     /// Places where the scan counter jumped by more than 1, and scans missing in them.
     pub scan_counter_gaps: u64,
     pub scans_missing: u64,
@@ -101,6 +108,16 @@ pub struct Capture {
     pub stats: DecodeStats,
     /// Bad pieces that were skipped (`on_error: skip`), in stream order.
     pub errors: Vec<DecodeError>,
+    /// The container the stream came in.
+    pub container: Container,
+    /// A raw stream whose frames are separated by line breaks (a CoLa-A text log).
+    pub text_log: bool,
+    /// pcap/pcapng: the reassembled scanner-to-host TCP connections, in stream order.
+    pub connections: Vec<Connection>,
+    /// pcap/pcapng: what was not the scanner's stream.
+    pub ignored: Ignored,
+    /// What the start-up answers in the stream say about the device.
+    pub device: DeviceAnswers,
 }
 
 impl Capture {
@@ -134,39 +151,19 @@ impl<const BITS: u32> Unwrap<BITS> {
     }
 }
 
-/// Where the payloads of a `.pcapng.json` wrapper start in the concatenated stream.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct Entries {
-    starts: Vec<u64>,
-    times: Vec<Option<f64>>,
-}
-
-impl Entries {
-    fn locate(&self, offset: u64) -> Option<(u64, u64)> {
-        if self.starts.is_empty() {
-            return None;
-        }
-        let i = self.starts.partition_point(|&s| s <= offset).max(1) - 1;
-        Some((i as u64, offset - self.starts[i]))
-    }
-    fn time(&self, offset: u64) -> Option<f64> {
-        self.locate(offset)
-            .and_then(|(i, _)| self.times[i as usize])
-    }
-}
-
 /// Decodes a raw stream with the default options (`on_error: fail`).
 pub fn decode_stream(bytes: &[u8]) -> Result<Capture, CaptureError> {
     decode_stream_with(bytes, &DecodeOptions::default())
 }
 
-/// Decodes a raw stream (CoLa-A and/or CoLa-B frames back to back).
+/// Decodes a raw stream (CoLa-A and/or CoLa-B frames back to back, white space between
+/// frames allowed) as it is, without looking for a container.
 pub fn decode_stream_with(bytes: &[u8], opts: &DecodeOptions) -> Result<Capture, CaptureError> {
-    decode_impl(bytes, &Entries::default(), opts)
+    decode_impl(&Stream::raw(bytes), opts)
 }
 
-/// Reads a capture file: a `.pcapng.json` wrapper (detected by its leading `[`) or a raw
-/// stream.
+/// Reads a capture file of any understood container (detected from its bytes, see
+/// [`crate::container`]).
 pub fn read_capture(path: &Path) -> Result<Capture, CaptureError> {
     read_capture_with(path, &DecodeOptions::default())
 }
@@ -176,127 +173,81 @@ pub fn read_capture_with(path: &Path, opts: &DecodeOptions) -> Result<Capture, C
         path: path.display().to_string(),
         message: format!("cannot read capture: {e}"),
     })?;
-    decode_bytes(&bytes, opts).map_err(|e| match e {
-        CaptureError::Wrapper { message, .. } => CaptureError::Wrapper {
-            path: path.display().to_string(),
-            message,
-        },
-        e => e,
-    })
+    container::check_capture(&bytes).map_err(|e| e.with_path(path))?;
+    decode_bytes(&bytes, opts).map_err(|e| e.with_path(path))
 }
 
-/// How a capture file holds the scanner's bytes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Layout {
-    /// The byte stream of the scanner's TCP port, frames back to back.
-    Raw,
-    /// sick_scan_xd's `.pcapng.json`: a JSON list of packets (leading `[`).
-    PcapngJson,
-}
+/// How a capture file holds the scanner's bytes (the container).
+pub type Layout = Container;
 
-impl Layout {
-    /// The layout of a capture from its first bytes; `None` while they do not tell yet (a
-    /// stream that so far is only white space, unless `at_end`). Every reader of captures
-    /// decides with this, so a file and the same bytes streamed are read alike.
-    pub fn detect(prefix: &[u8], at_end: bool) -> Option<Layout> {
-        match prefix.iter().find(|c| !c.is_ascii_whitespace()) {
-            Some(b'[') => Some(Layout::PcapngJson),
-            Some(_) => Some(Layout::Raw),
-            None => at_end.then_some(Layout::Raw),
-        }
-    }
-}
-
-/// Decodes a file's bytes: a `.pcapng.json` wrapper or a raw stream.
+/// Decodes a file's bytes: the container is detected, then the stream inside it decoded.
 pub fn decode_bytes(bytes: &[u8], opts: &DecodeOptions) -> Result<Capture, CaptureError> {
-    match Layout::detect(bytes, true).expect("decided at the end") {
-        Layout::PcapngJson => {
-            let (stream, entries) = unwrap_pcapng_json(bytes)?;
-            decode_impl(&stream, &entries, opts)
-        }
-        Layout::Raw => decode_impl(bytes, &Entries::default(), opts),
-    }
+    decode_impl(&container::unwrap(bytes)?, opts)
 }
 
-/// The raw byte stream inside a `.pcapng.json` wrapper: its entries' payloads concatenated.
+/// The scanner's byte stream inside a capture of any container (a raw stream: the bytes
+/// themselves), e.g. for an emulator to replay.
+pub fn scanner_stream(bytes: &[u8]) -> Result<Vec<u8>, CaptureError> {
+    container::unwrap(bytes).map(|s| s.bytes.into_owned())
+}
+
+/// The raw byte stream inside a `.pcapng.json` wrapper (or any other container; see
+/// [`scanner_stream`]).
 pub fn pcapng_json_stream(bytes: &[u8]) -> Result<Vec<u8>, CaptureError> {
-    unwrap_pcapng_json(bytes).map(|(stream, _)| stream)
+    scanner_stream(bytes)
 }
 
-/// The raw frames of a `.pcapng.json` wrapper: one frame per entry in `tcp.payload`
-/// (`02:02:02:02:...`), concatenated.
-fn unwrap_pcapng_json(bytes: &[u8]) -> Result<(Vec<u8>, Entries), CaptureError> {
-    #[derive(Deserialize)]
-    struct Entry {
-        #[serde(rename = "_source")]
-        source: Source,
-    }
-    #[derive(Deserialize)]
-    struct Source {
-        layers: Layers,
-    }
-    #[derive(Deserialize)]
-    struct Layers {
-        tcp: Tcp,
-    }
-    #[derive(Deserialize)]
-    struct Tcp {
-        #[serde(rename = "tcp.payload")]
-        payload: String,
-        #[serde(rename = "Timestamps", default)]
-        timestamps: Option<Timestamps>,
-    }
-    #[derive(Deserialize)]
-    struct Timestamps {
-        #[serde(rename = "tcp.time_relative")]
-        time_relative: Option<String>,
-    }
-    let wrap = |message: String| CaptureError::Wrapper {
-        path: String::new(),
-        message,
-    };
-    let list: Vec<Entry> = serde_json::from_slice(bytes).map_err(|e| wrap(e.to_string()))?;
-    let mut stream = Vec::with_capacity(bytes.len() / 3);
-    let mut entries = Entries::default();
-    for (i, e) in list.iter().enumerate() {
-        entries.starts.push(stream.len() as u64);
-        let t = e
-            .source
-            .layers
-            .tcp
-            .timestamps
-            .as_ref()
-            .and_then(|t| t.time_relative.as_deref())
-            .and_then(|s| s.parse().ok());
-        entries.times.push(t);
-        let hex = e.source.layers.tcp.payload.as_bytes();
-        if hex.is_empty() {
-            continue;
-        }
-        // "aa:bb:cc": two digits, then a colon before every further byte.
-        if (hex.len() + 1) % 3 != 0 {
-            return Err(wrap(format!(
-                "entry {i}: tcp.payload has {} characters, not `hh:hh:..`",
-                hex.len()
-            )));
-        }
-        for (k, pair) in hex.chunks(3).enumerate() {
-            let digit = |c: u8| (c as char).to_digit(16);
-            match (digit(pair[0]), digit(pair[1]), pair.get(2)) {
-                (Some(h), Some(l), None | Some(b':')) => stream.push((h * 16 + l) as u8),
-                _ => {
-                    return Err(wrap(format!(
-                        "entry {i}: tcp.payload byte {k} is not `hh:`"
-                    )))
-                }
-            }
+/// Line and column of the next byte of a raw stream of text frames (a CoLa-A log), kept as
+/// the walk goes, so a file and the same bytes streamed name the same place. Numbering stops
+/// at the first CoLa-B frame (binary: its bytes are not lines).
+#[derive(Clone, Copy, Debug)]
+struct Lines {
+    on: bool,
+    /// 1-based line of the next byte, and the stream offset where that line starts.
+    line: u64,
+    line_start: u64,
+}
+
+impl Lines {
+    fn new(on: bool) -> Self {
+        Lines {
+            on,
+            line: 1,
+            line_start: 0,
         }
     }
-    Ok((stream, entries))
+
+    /// Line and column of stream offset `at` in `piece` (which starts at stream offset
+    /// `start`), not yet counted.
+    fn at(&self, piece: &[u8], start: u64, at: u64) -> Option<(u64, u64)> {
+        if !self.on {
+            return None;
+        }
+        let upto = &piece[..((at - start) as usize).min(piece.len())];
+        match upto.iter().rposition(|&c| c == b'\n') {
+            None => Some((self.line, at - self.line_start + 1)),
+            Some(i) => Some((
+                self.line + upto.iter().filter(|&&c| c == b'\n').count() as u64,
+                at - (start + i as u64 + 1) + 1,
+            )),
+        }
+    }
+
+    /// Counts the line breaks of `piece`, which starts at stream offset `start`.
+    fn pass(&mut self, piece: &[u8], start: u64) {
+        if !self.on {
+            return;
+        }
+        if let Some(i) = piece.iter().rposition(|&c| c == b'\n') {
+            self.line += piece.iter().filter(|&&c| c == b'\n').count() as u64;
+            self.line_start = start + i as u64 + 1;
+        }
+    }
 }
 
 fn locate(
-    entries: &Entries,
+    places: &Places,
+    line_column: Option<(u64, u64)>,
     telegram_index: u64,
     at: u64,
     kind: crate::error::ErrorKind,
@@ -304,7 +255,8 @@ fn locate(
     DecodeError {
         telegram_index,
         byte_offset: at,
-        entry: entries.locate(at),
+        location: places.locate(at),
+        line_column,
         kind,
     }
 }
@@ -379,7 +331,7 @@ pub(crate) fn decode_pieces(
             payload.0 - start,
             payload.1 - start,
         )),
-        Piece::Bad { .. } => None,
+        Piece::Bad { .. } | Piece::Whitespace { .. } => None,
     };
     if pieces.len() < 4 {
         pieces.iter().map(decode).collect() // one telegram of a live stream: no fork
@@ -403,11 +355,24 @@ pub(crate) struct Walker {
     /// (scan counter, telegram counter) of the last scan kept.
     last: Option<(i64, i64)>,
     telegram_index: u64,
+    lines: Lines,
+    device: DeviceAnswers,
+}
+
+/// What a walk found, at its end.
+pub(crate) struct Walked {
+    pub stats: DecodeStats,
+    pub errors: Vec<DecodeError>,
+    pub device: DeviceAnswers,
 }
 
 impl Walker {
-    pub(crate) fn new(opts: &DecodeOptions) -> Self {
+    /// `text_lines`: the stream may be a text log whose places are named by line:column (a
+    /// raw stream; not a container's).
+    pub(crate) fn new(opts: &DecodeOptions, text_lines: bool) -> Self {
         Walker {
+            lines: Lines::new(text_lines),
+            device: DeviceAnswers::default(),
             opts: *opts,
             stats: DecodeStats::default(),
             errors: Vec::new(),
@@ -430,11 +395,37 @@ impl Walker {
         decoded: Option<Result<Telegram, FrameError>>,
         bytes: &[u8],
         base: u64,
-        entries: &Entries,
+        places: &Places,
         window: &mut impl FrameWindow,
     ) -> Result<Option<ScanRecord>, CaptureError> {
+        let (start, end) = piece.range();
+        let piece_bytes = &bytes[start..end];
+        let binary = matches!(
+            piece,
+            Piece::Frame {
+                dialect: Dialect::ColaB,
+                ..
+            }
+        );
+        let lines = if binary {
+            Lines::new(false)
+        } else {
+            self.lines
+        };
+        let line_column = |at: u64| lines.at(piece_bytes, base + start as u64, at);
+        if binary {
+            self.lines.on = false;
+        } else {
+            self.lines.pass(piece_bytes, base + start as u64);
+        }
         let stats = &mut self.stats;
         let error = match (piece, decoded) {
+            (Piece::Whitespace { start, end }, _) => {
+                stats.separator_bytes += (end - start) as u64;
+                stats.separator_line_breaks +=
+                    bytes[*start..*end].iter().filter(|&&c| c == b'\n').count() as u64;
+                return Ok(None);
+            }
             (
                 Piece::Bad {
                     start,
@@ -446,10 +437,12 @@ impl Walker {
             ) => {
                 stats.bytes_dropped += (resume - start) as u64;
                 // Garbage is not a telegram; a bad frame is one.
+                let at = base + *at as u64;
                 let e = locate(
-                    entries,
+                    places,
+                    line_column(at),
                     self.telegram_index,
-                    base + *at as u64,
+                    at,
                     kind.clone(),
                 );
                 if !matches!(kind, crate::error::ErrorKind::Garbage { .. }) {
@@ -471,10 +464,16 @@ impl Walker {
                 match result {
                     Err(e) => {
                         stats.bytes_dropped += (end - start) as u64;
-                        locate(entries, index, base + (start + e.offset) as u64, e.kind)
+                        let at = base + (start + e.offset) as u64;
+                        locate(places, line_column(at), index, at, e.kind)
                     }
                     Ok(Telegram::Other { name }) => {
                         stats.frames += 1;
+                        if DeviceAnswers::wants(&name) {
+                            if let Some(strings) = answer_strings(&bytes[*start..*end], *dialect) {
+                                self.device.take(&name, strings);
+                            }
+                        }
                         *stats.telegrams_by_name.entry(name).or_default() += 1;
                         return Ok(None);
                     }
@@ -518,7 +517,7 @@ impl Walker {
                             dialect: *dialect,
                             telegram_index: index,
                             byte_offset: start,
-                            host_time_s: entries.time(start),
+                            host_time_s: places.host_time_s(start),
                             time_us,
                             transmission_time_us,
                             telegram_counter,
@@ -540,10 +539,7 @@ impl Walker {
     }
 
     /// The end of the stream (`bytes` long): the share of bad pieces against the limit.
-    pub(crate) fn finish(
-        mut self,
-        bytes: u64,
-    ) -> Result<(DecodeStats, Vec<DecodeError>), CaptureError> {
+    pub(crate) fn finish(mut self, bytes: u64) -> Result<Walked, CaptureError> {
         let stats = &mut self.stats;
         stats.bytes = bytes;
         let total = stats.frames + stats.dropped;
@@ -559,32 +555,45 @@ impl Walker {
                 });
             }
         }
-        Ok((self.stats, self.errors))
+        Ok(Walked {
+            stats: self.stats,
+            errors: self.errors,
+            device: self.device,
+        })
     }
 }
 
-fn decode_impl(
-    bytes: &[u8],
-    entries: &Entries,
-    opts: &DecodeOptions,
-) -> Result<Capture, CaptureError> {
-    let pieces = split_stream(bytes);
-    let decoded = decode_pieces(bytes, &pieces);
-    let mut walker = Walker::new(opts);
+fn decode_impl(stream: &Stream, opts: &DecodeOptions) -> Result<Capture, CaptureError> {
+    let bytes: &[u8] = &stream.bytes;
+    let mut walker = Walker::new(opts, stream.container == Container::Raw);
     let mut window = RangeWindow {
         bytes,
         ranges: Default::default(),
     };
     let mut scans = Vec::new();
-    for (piece, result) in pieces.iter().zip(decoded) {
-        if let Some(scan) = walker.step(piece, result, bytes, 0, entries, &mut window)? {
-            scans.push(scan);
+    // Each run on its own: no frame is joined across a new connection or a hole.
+    for (run_start, run_end) in stream.runs() {
+        let run = &bytes[run_start..run_end];
+        let pieces = split_stream(run);
+        let decoded = decode_pieces(run, &pieces);
+        for (piece, result) in pieces.iter().zip(decoded) {
+            let base = run_start as u64;
+            if let Some(scan) =
+                walker.step(piece, result, run, base, &stream.places, &mut window)?
+            {
+                scans.push(scan);
+            }
         }
     }
-    let (stats, errors) = walker.finish(bytes.len() as u64)?;
+    let walked = walker.finish(bytes.len() as u64)?;
     Ok(Capture {
         scans,
-        stats,
-        errors,
+        text_log: stream.container == Container::Raw && walked.stats.separator_line_breaks > 0,
+        stats: walked.stats,
+        errors: walked.errors,
+        device: walked.device,
+        container: stream.container,
+        connections: stream.connections.clone(),
+        ignored: stream.ignored.clone(),
     })
 }

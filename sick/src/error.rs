@@ -6,6 +6,8 @@ use std::fmt;
 
 use serde::Serialize;
 
+use crate::container::Location;
+
 /// What is wrong with one frame or one stretch of the stream.
 #[derive(Clone, Debug, PartialEq, Serialize, thiserror::Error)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -50,11 +52,13 @@ pub enum ErrorKind {
 pub struct DecodeError {
     /// 0-based index of the frame in the stream (for garbage: the frame that follows it).
     pub telegram_index: u64,
-    /// Absolute byte offset of the problem in the stream (for a `.pcapng.json` wrapper: in
-    /// the concatenation of its payloads, see `entry`).
+    /// Absolute byte offset of the problem in the scanner's stream (for a container: in the
+    /// stream it holds, see `location`).
     pub byte_offset: u64,
-    /// For a `.pcapng.json` wrapper: (0-based JSON entry, byte offset inside its payload).
-    pub entry: Option<(u64, u64)>,
+    /// For a container (`.pcapng.json`, pcap, pcapng): the entry or packet holding the byte.
+    pub location: Option<Location>,
+    /// For a raw stream of text frames (a CoLa-A log): 1-based line and column.
+    pub line_column: Option<(u64, u64)>,
     pub kind: ErrorKind,
 }
 
@@ -65,8 +69,11 @@ impl fmt::Display for DecodeError {
             "telegram {} at byte offset {}",
             self.telegram_index, self.byte_offset
         )?;
-        if let Some((entry, off)) = self.entry {
-            write!(f, " (JSON entry {entry}, payload byte {off})")?;
+        if let Some(l) = &self.location {
+            write!(f, " ({l})")?;
+        }
+        if let Some((line, column)) = self.line_column {
+            write!(f, " (line {line}, column {column})")?;
         }
         write!(f, ": {}", self.kind)
     }
@@ -133,8 +140,11 @@ pub enum CaptureError {
     #[error("{path}: {message}")]
     Io { path: String, message: String },
     /// The `.pcapng.json` wrapper is malformed.
-    #[error("{path}: not a pcapng.json capture: {message}")]
+    #[error("{}not a pcapng.json capture: {message}", file_prefix(path))]
     Wrapper { path: String, message: String },
+    /// Not a container bedscan understands, or a pcap/pcapng it cannot take apart.
+    #[error("{}{message}", file_prefix(path))]
+    Format { path: String, message: String },
     /// `on_error: fail` and a telegram is bad.
     #[error("{0}")]
     Telegram(Box<DecodeError>),
@@ -149,6 +159,33 @@ pub enum CaptureError {
         limit: f64,
         first: Box<DecodeError>,
     },
+}
+
+/// `path: ` when the error knows its file.
+fn file_prefix(path: &str) -> String {
+    if path.is_empty() {
+        String::new()
+    } else {
+        format!("{path}: ")
+    }
+}
+
+impl CaptureError {
+    /// The same error naming the file it came from.
+    pub fn with_path(self, file: &std::path::Path) -> Self {
+        let file = file.display().to_string();
+        match self {
+            CaptureError::Wrapper { message, .. } => CaptureError::Wrapper {
+                path: file,
+                message,
+            },
+            CaptureError::Format { message, .. } => CaptureError::Format {
+                path: file,
+                message,
+            },
+            e => e,
+        }
+    }
 }
 
 /// A `ScanData` that cannot be written as a telegram.

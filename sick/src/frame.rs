@@ -204,6 +204,46 @@ pub(crate) fn decode_framed(
     }
 }
 
+/// The string values of an answer such as `sRA DeviceIdent` (`name`, `version`) or
+/// `sRA FirmwareVersion`: length-prefixed strings back to back after the name (CoLa-B: u16
+/// length; CoLa-A: hex length, a space, the characters). `None` when the payload is not that.
+pub fn answer_strings(frame: &[u8], dialect: Dialect) -> Option<Vec<String>> {
+    use crate::fields::FieldReader;
+    let (d, start, end) = check_frame(frame).ok()?;
+    if d != dialect {
+        return None;
+    }
+    let (_, name) = command(&frame[start..end])?;
+    let after_name = start + 4 + name.len();
+    let mut out = Vec::new();
+    match dialect {
+        Dialect::ColaB => {
+            if after_name >= end || frame[after_name] != b' ' {
+                return None;
+            }
+            let mut r = BinReader {
+                frame,
+                pos: after_name + 1,
+                end,
+            };
+            while r.offset() < end {
+                out.push(r.string("answer string").ok()?);
+            }
+        }
+        Dialect::ColaA => {
+            let mut r = TextReader {
+                frame,
+                pos: after_name,
+                end,
+            };
+            while r.offset() < end {
+                out.push(r.string("answer string").ok()?);
+            }
+        }
+    }
+    Some(out)
+}
+
 /// Checks the framing of one complete frame; returns the payload range.
 pub(crate) fn check_frame(frame: &[u8]) -> Result<(Dialect, usize, usize), FrameError> {
     if frame.len() >= 4 && frame[..4] == COLA_B_MAGIC {
@@ -314,6 +354,19 @@ pub(crate) enum Piece {
         at: usize,
         kind: ErrorKind,
     },
+    /// White space between frames (the line breaks of a text log), followed by a frame
+    /// start or the end of the stream.
+    Whitespace { start: usize, end: usize },
+}
+
+impl Piece {
+    /// The bytes the piece covers.
+    pub(crate) fn range(&self) -> (usize, usize) {
+        match *self {
+            Piece::Frame { start, end, .. } | Piece::Whitespace { start, end } => (start, end),
+            Piece::Bad { start, resume, .. } => (start, resume),
+        }
+    }
 }
 
 /// Could a frame start at `p`? `02 02 02 02` (CoLa-B) or `02 s` (CoLa-A: every command
@@ -378,7 +431,7 @@ pub(crate) fn split_pieces(b: &[u8], at_end: bool) -> (Vec<Piece>, usize) {
             break;
         };
         p = match &piece {
-            Piece::Frame { end, .. } => *end,
+            Piece::Frame { end, .. } | Piece::Whitespace { end, .. } => *end,
             Piece::Bad { resume, .. } => *resume,
         };
         out.push(piece);
@@ -388,6 +441,22 @@ pub(crate) fn split_pieces(b: &[u8], at_end: bool) -> (Vec<Piece>, usize) {
 
 /// The piece that starts at `p`, or `None` when it depends on bytes not yet there.
 fn next_piece(b: &[u8], p: usize, at_end: bool) -> Option<Piece> {
+    if b[p].is_ascii_whitespace() {
+        // White space up to a frame start (or the end) separates frames; followed by
+        // anything else it is part of the garbage that follows.
+        let end = b[p..]
+            .iter()
+            .position(|c| !c.is_ascii_whitespace())
+            .map_or(b.len(), |i| p + i);
+        let separates = if end == b.len() {
+            at_end.then_some(true)?
+        } else {
+            frame_start(b, end, at_end)?
+        };
+        if separates {
+            return Some(Piece::Whitespace { start: p, end });
+        }
+    }
     if !frame_start(b, p, at_end)? {
         let resume = next_start(b, p, at_end)?;
         return Some(Piece::Bad {

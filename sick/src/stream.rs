@@ -7,7 +7,9 @@
 //! walk the pieces with the same [`Walker`]. Only the raw stream of a scanner is decoded as
 //! it comes; a wrapper (`.pcapng.json`) is kept and decoded at [`StreamDecoder::finish`].
 
-use crate::capture::{decode_bytes, decode_pieces, CopyWindow, Entries, Layout, Walker};
+use crate::capture::{decode_bytes, decode_pieces, CopyWindow, Layout, Walker};
+use crate::container::{Connection, Container, Ignored, Places};
+use crate::device::DeviceAnswers;
 use crate::error::CaptureError;
 use crate::frame::split_pieces;
 use crate::{DecodeError, DecodeOptions, DecodeStats, ScanRecord};
@@ -37,8 +39,18 @@ pub struct StreamEnd {
     pub stats: DecodeStats,
     /// Bad pieces skipped (`on_error: skip`), in stream order.
     pub errors: Vec<DecodeError>,
-    /// The stream was a wrapper, decoded only now.
+    /// The stream was a container (`.pcapng.json`, pcap, pcapng), decoded only now.
     pub wrapper: bool,
+    /// What the start-up answers in the stream say about the device.
+    pub device: DeviceAnswers,
+    /// The container, as [`Capture::container`](crate::Capture::container) says it.
+    pub container: Container,
+    /// A raw stream whose frames are separated by line breaks (a CoLa-A text log).
+    pub text_log: bool,
+    /// pcap/pcapng: the reassembled scanner-to-host TCP connections.
+    pub connections: Vec<Connection>,
+    /// pcap/pcapng: what was not the scanner's stream.
+    pub ignored: Ignored,
 }
 
 impl StreamDecoder {
@@ -49,7 +61,7 @@ impl StreamDecoder {
             pending: Vec::new(),
             pending_offset: 0,
             wait_for: 0,
-            walker: Walker::new(opts),
+            walker: Walker::new(opts, true),
             window: CopyWindow::default(),
             failed: None,
         }
@@ -83,25 +95,36 @@ impl StreamDecoder {
             return Err(spent(first));
         }
         match Layout::detect(&self.pending, true) {
-            Some(Layout::PcapngJson) if self.layout != Some(Layout::Raw) => {
+            Some(layout) if layout != Layout::Raw && self.layout != Some(Layout::Raw) => {
                 let cap = decode_bytes(&self.pending, &self.opts)?;
                 Ok(StreamEnd {
                     scans: cap.scans,
                     stats: cap.stats,
                     errors: cap.errors,
                     wrapper: true,
+                    device: cap.device,
+                    container: cap.container,
+                    text_log: cap.text_log,
+                    connections: cap.connections,
+                    ignored: cap.ignored,
                 })
             }
             _ => {
                 self.layout = Some(Layout::Raw);
                 let scans = self.split(true)?;
                 let bytes = self.bytes();
-                let (stats, errors) = self.walker.finish(bytes)?;
+                let walked = self.walker.finish(bytes)?;
+                let text_log = walked.stats.separator_line_breaks > 0;
                 Ok(StreamEnd {
                     scans,
-                    stats,
-                    errors,
+                    stats: walked.stats,
+                    errors: walked.errors,
                     wrapper: false,
+                    text_log,
+                    device: walked.device,
+                    container: Container::Raw,
+                    connections: Vec::new(),
+                    ignored: Ignored::default(),
                 })
             }
         }
@@ -117,7 +140,7 @@ impl StreamDecoder {
                 result,
                 &self.pending,
                 self.pending_offset,
-                &Entries::default(),
+                &Places::default(),
                 &mut self.window,
             );
             match step {

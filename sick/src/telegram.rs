@@ -109,7 +109,35 @@ pub struct ScanData {
     pub event: Option<EventBlock>,
 }
 
+/// What a channel carries, from its name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ChannelKind {
+    /// `DISTn`: ranges of echo n (1..5).
+    Dist(u8),
+    /// `RSSIn`: remissions of echo n.
+    Rssi(u8),
+    /// `ANGL`, `VANG`, ...: per-beam angle corrections or elevations (sick_scan_xd reads
+    /// them for the LMS4000/MRS1000 azimuth table and the MRS6000 elevations).
+    Angles,
+    /// Anything else.
+    Other,
+}
+
 impl Channel {
+    /// The channel's kind from its name (`DIST1`..`DIST5`, `RSSI1`..`RSSI5`, `ANGL1`...).
+    pub fn kind(&self) -> ChannelKind {
+        let echo = |s: &str| s.parse::<u8>().ok().filter(|n| (1..=5).contains(n));
+        if let Some(n) = self.name.strip_prefix("DIST").and_then(echo) {
+            ChannelKind::Dist(n)
+        } else if let Some(n) = self.name.strip_prefix("RSSI").and_then(echo) {
+            ChannelKind::Rssi(n)
+        } else if self.name.starts_with("ANGL") || self.name.starts_with("VANG") {
+            ChannelKind::Angles
+        } else {
+            ChannelKind::Other
+        }
+    }
+
     /// SICK angle of value `i` in degrees: `start + i * step` (frames.md "Beam direction").
     #[inline]
     pub fn angle_deg(&self, i: usize) -> f64 {
@@ -143,6 +171,24 @@ impl ScanData {
     /// Scan frequency in Hz as the telegram states it (1/100 Hz on the wire).
     pub fn scan_frequency_hz(&self) -> f64 {
         self.scan_frequency as f64 / 100.0
+    }
+
+    /// Measurement frequency (shots per second) as the telegram states it (100 Hz units).
+    pub fn measurement_frequency_hz(&self) -> f64 {
+        self.measurement_frequency as f64 * 100.0
+    }
+
+    /// The layer-angle field (reserved byte A), signed as the MRS devices send it.
+    pub fn layer_angle_raw(&self) -> i16 {
+        self.reserved_a as i16
+    }
+
+    /// Every channel, 16-bit block first, with its width in bits.
+    pub fn channels(&self) -> impl Iterator<Item = (&Channel, u8)> {
+        self.channels_16bit
+            .iter()
+            .map(|c| (c, 16))
+            .chain(self.channels_8bit.iter().map(|c| (c, 8)))
     }
 }
 

@@ -165,7 +165,8 @@ fn a_flat_wall_is_flat_with_deskew_and_bent_without() {
     let decode: DecodeSickConfig = serde_json::from_value(json!({ "file": "-" })).unwrap();
     let (cloud_l, table, _) = DecodeSick::new(decode, &BuildContext::default())
         .unwrap()
-        .build(&capture);
+        .build(&capture)
+        .unwrap();
     let deskew: DeskewConfig = serde_json::from_value(json!({
         "ticks_per_rev": 3_600_000.0,
         "zero_ticks": 1_000_000,

@@ -69,7 +69,7 @@ fn bench(c: &mut Criterion) {
         group.bench_function(format!("{name}/decode_deskew_transform"), |b| {
             b.iter(|| {
                 let cap = bedscan_sick::decode_bytes(&bytes, &opts).unwrap();
-                let (cloud, table, _) = decode.build(&cap);
+                let (cloud, table, _) = decode.build(&cap).unwrap();
                 let (r, _) = deskew.apply(&cloud, Some(&table)).unwrap();
                 let w = transform_cloud(&r, &world_from_rotation, Frame::World);
                 assert!(w.len() > 670_000);
@@ -82,8 +82,10 @@ fn bench(c: &mut Criterion) {
         if dialect == Dialect::ColaB {
             // The stages alone (the same for both dialects).
             let cap = bedscan_sick::decode_bytes(&bytes, &opts).unwrap();
-            group.bench_function("cloud_in_L_only", |b| b.iter(|| decode.build(&cap)));
-            let (cloud, table, _) = decode.build(&cap);
+            group.bench_function("cloud_in_L_only", |b| {
+                b.iter(|| decode.build(&cap).unwrap())
+            });
+            let (cloud, table, _) = decode.build(&cap).unwrap();
             group.bench_function("deskew_only", |b| {
                 b.iter(|| deskew.apply(&cloud, Some(&table)).unwrap())
             });
@@ -131,7 +133,7 @@ fn cpu_report() {
             lap(3, &mut stage_cpu); // nothing runs between two laps: adds 0
             let cap = bedscan_sick::decode_bytes(&bytes, &DecodeOptions::default()).unwrap();
             lap(0, &mut stage_cpu);
-            let (cloud, table, _) = decode.build(&cap);
+            let (cloud, table, _) = decode.build(&cap).unwrap();
             lap(1, &mut stage_cpu);
             let (r, _) = deskew.apply(&cloud, Some(&table)).unwrap();
             lap(2, &mut stage_cpu);

@@ -36,6 +36,10 @@ pub fn run(args: Args) -> Result<(), Failure> {
         if r.outputs.contains(&PortType::Calibration) {
             print!("{}", calibration_lines(r));
         }
+        // A stage's one-line account of what it saw (decode_sick: device, data, drops).
+        if let Some(h) = r.summary.get("headline").and_then(|h| h.as_str()) {
+            println!("      {h}");
+        }
         if let Some(m) = &r.measurement {
             for key in ["length_mm", "width_mm", "height_mm", "omega_deg", "repark"] {
                 if let Some(v) = m.get(key) {

@@ -6,19 +6,31 @@
 //! (a scan waits until one period is known); at the end the capture's median is computed as
 //! the batch stage computes it, and every run built with another value is rebuilt and
 //! reported as revised, so the result is the batch stage's whatever the stream did.
+//!
+//! The same holds for what the whole capture decides ([`ScanContext`]: the device and how
+//! its layer field reads, e.g. an MRS1000 known by its layer values, the minimum range, the
+//! echo columns): a run is built with the context of the scans so far (without the
+//! start-up answers, which the decoder gives at the end), and at the end every run built
+//! with a context that builds differently from the capture's is rebuilt. A context or a
+//! build that fails while streaming stops the streaming build; the rest is built at the end,
+//! where the capture's own context gives the batch stage's error.
 
 use std::sync::Arc;
 
 use bedscan_pipeline::stream::{Delta, Feed, Finished, Revised, StreamingStage};
 use bedscan_pipeline::{Frame, Input, PointCloud, ScanTable, StageError};
+use bedscan_sick::device::DeviceAnswers;
 use bedscan_sick::{Capture, ScanRecord, StreamDecoder};
 
-use super::{median_scan_period_s, period_between, BuildCounts, BuiltScans, DecodeSick};
+use super::{
+    median_scan_period_s, period_between, BuildCounts, BuiltScans, DecodeSick, ScanContext,
+};
 
 /// A run of consecutive scans built with one scan period.
 struct Run {
     first: u32,
     period: Option<f64>,
+    context: ScanContext,
     built: BuiltScans,
 }
 
@@ -33,6 +45,8 @@ pub(super) struct DecodeStream {
     runs: Vec<Run>,
     /// Scans built (in `runs`) so far.
     built: usize,
+    /// A context or a build failed while streaming: the rest is built at the end.
+    deferred: bool,
 }
 
 impl DecodeStream {
@@ -45,6 +59,7 @@ impl DecodeStream {
             periods: Vec::new(),
             runs: Vec::new(),
             built: 0,
+            deferred: false,
         }
     }
 
@@ -53,13 +68,23 @@ impl DecodeStream {
         self.periods.get(self.periods.len() / 2).copied()
     }
 
-    fn build(&self, from: usize, period: Option<f64>) -> Run {
+    /// Scans `from..` with the context of the scans so far; `None` if that fails.
+    fn build(&self, from: usize, period: Option<f64>) -> Option<Run> {
         let first = from as u32;
-        Run {
+        let context = self
+            .stage
+            .context(&self.scans, &DeviceAnswers::default())
+            .ok()?;
+        let built = self
+            .stage
+            .build_scans(&self.scans[from..], first, period, &context)
+            .ok()?;
+        Some(Run {
             first,
             period,
-            built: self.stage.build_scans(&self.scans[from..], first, period),
-        }
+            context,
+            built,
+        })
     }
 }
 
@@ -88,10 +113,13 @@ impl StreamingStage for DecodeStream {
             self.scans.push(scan);
         }
         let period = self.running_median();
-        if self.built == self.scans.len() || period.is_none() {
+        if self.deferred || self.built == self.scans.len() || period.is_none() {
             return Ok(Delta::default());
         }
-        let run = self.build(self.built, period);
+        let Some(run) = self.build(self.built, period) else {
+            self.deferred = true;
+            return Ok(Delta::default());
+        };
         let delta = Delta {
             row_scans: run.first..self.scans.len() as u32,
             rows: Some(Arc::new(run.built.cloud.clone())),
@@ -126,14 +154,24 @@ impl StreamingStage for DecodeStream {
             scans,
             stats: end.stats,
             errors: end.errors,
+            container: end.container,
+            text_log: end.text_log,
+            connections: end.connections,
+            ignored: end.ignored,
+            device: end.device,
         };
         stage.check_scans(&cap)?;
+        let context = stage.context(&cap.scans, &cap.device)?;
         let period = median_scan_period_s(&cap.scans);
         let mut revised = Vec::new();
-        for run in runs.iter_mut().filter(|r| !same(r.period, period)) {
+        for run in runs
+            .iter_mut()
+            .filter(|r| !same(r.period, period) || !r.context.builds_like(&context))
+        {
             let n = run.built.table.len();
             let range = run.first as usize..run.first as usize + n;
-            run.built = stage.build_scans(&cap.scans[range.clone()], run.first, period);
+            run.built =
+                stage.build_scans(&cap.scans[range.clone()], run.first, period, &context)?;
             run.period = period;
             revised.extend(range.map(|s| s as u32));
         }
@@ -141,7 +179,8 @@ impl StreamingStage for DecodeStream {
             runs.push(Run {
                 first: built as u32,
                 period,
-                built: stage.build_scans(&cap.scans[built..], built as u32, period),
+                built: stage.build_scans(&cap.scans[built..], built as u32, period, &context)?,
+                context: context.clone(),
             });
         }
         let parts: Vec<&PointCloud> = runs.iter().map(|r| &r.built.cloud).collect();
@@ -149,14 +188,14 @@ impl StreamingStage for DecodeStream {
         let mut counts = BuildCounts::default();
         let mut table = Vec::with_capacity(cap.scans.len());
         for run in &runs {
-            counts += run.built.counts;
+            counts += &run.built.counts;
             table.extend_from_slice(&run.built.table);
         }
-        let summary = stage.summary(&cap, &counts, period);
         let table = ScanTable {
             scans: table,
             median_period_s: period,
         };
+        let summary = stage.summary(&cap, &context, &counts, &table, period);
         Ok(Finished {
             output: stage.output(cloud, table, summary)?,
             revised: if revised.is_empty() {

@@ -1,0 +1,233 @@
+//! `decode_sick` on every bundled real recording (data/sick/, Apache-2.0, SOURCES.md there):
+//! counts, device summary, and every point checked against an independent reading of the
+//! telegrams written here (fixed CoLa-B offsets of the spec's §5 table, not the decoder).
+
+use std::path::PathBuf;
+
+use bedscan_pipeline::{BuildContext, Input, Output, RunContext, Stage};
+use bedscan_stages::decode_sick::DecodeSick;
+use serde_json::{json, Value};
+
+fn recording(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../data/sick")
+        .join(name)
+}
+
+/// One scan telegram read by hand: the fields the cloud depends on.
+#[derive(Debug)]
+struct Raw {
+    layer: i16,
+    time_us: u32,
+    measurement_frequency: u32,
+    start: i32,
+    step: u16,
+    dist: Vec<u16>,
+}
+
+fn be16(b: &[u8], o: usize) -> u16 {
+    u16::from_be_bytes([b[o], b[o + 1]])
+}
+fn be32(b: &[u8], o: usize) -> u32 {
+    u32::from_be_bytes(b[o..o + 4].try_into().unwrap())
+}
+
+/// The scan telegrams of a `.pcapng.json`, read with the frame offsets of the spec (valid
+/// for telegrams without encoder, the case of every bundled recording: asserted), without
+/// duplicates.
+fn independent_reading(name: &str) -> Vec<Raw> {
+    let json: Value = serde_json::from_slice(&std::fs::read(recording(name)).unwrap()).unwrap();
+    let mut seen = std::collections::HashSet::new();
+    let mut out = vec![];
+    for entry in json.as_array().unwrap() {
+        let hex = entry["_source"]["layers"]["tcp"]["tcp.payload"]
+            .as_str()
+            .unwrap();
+        let b: Vec<u8> = hex
+            .split(':')
+            .map(|h| u8::from_str_radix(h, 16).unwrap())
+            .collect();
+        if !b.get(8..24).is_some_and(|c| c == b"sSN LMDscandata ") || !seen.insert(b.clone()) {
+            continue;
+        }
+        assert_eq!(be16(&b, 60), 0, "no encoder in the bundled recordings");
+        assert_eq!(&b[64..69], b"DIST1", "DIST1 is the first 16-bit channel");
+        let n = be16(&b, 83) as usize;
+        out.push(Raw {
+            layer: be16(&b, 50) as i16,
+            time_us: be32(&b, 38),
+            measurement_frequency: be32(&b, 56),
+            start: be32(&b, 77) as i32,
+            step: be16(&b, 81),
+            dist: (0..n).map(|i| be16(&b, 85 + 2 * i)).collect(),
+        });
+    }
+    out
+}
+
+fn decode(name: &str, options: Value) -> Output {
+    let mut o = options;
+    o["file"] = json!(recording(name));
+    let stage =
+        DecodeSick::new(serde_json::from_value(o).unwrap(), &BuildContext::default()).unwrap();
+    stage
+        .run(&Input::default(), &RunContext::default())
+        .unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// Every point of the decoded cloud against the hand reading: position from the spec's
+/// formula (elevation phi = -value / 100 deg for the MRS1000), beam angle, range, layer,
+/// and that exactly the beams with a range of at least 50 mm made points.
+fn check_points(name: &str, out: &Output, raws: &[Raw], mrs: bool) {
+    let c = out.cloud.as_ref().unwrap();
+    let (si, bi) = (
+        c.scan_index.as_ref().unwrap(),
+        c.beam_index.as_ref().unwrap(),
+    );
+    let expected: usize = raws
+        .iter()
+        .map(|r| r.dist.iter().filter(|&&d| d >= 50).count())
+        .sum();
+    assert_eq!(c.len(), expected, "{name}: points");
+    for j in 0..c.len() {
+        let raw = &raws[si[j] as usize];
+        let i = bi[j] as usize;
+        let r = raw.dist[i] as f64 / 1000.0;
+        let theta = ((raw.start as f64 + i as f64 * raw.step as f64) / 1e4).to_radians();
+        let phi = if mrs {
+            (-(raw.layer as f64) / 100.0).to_radians()
+        } else {
+            assert_eq!(raw.layer, 0);
+            0.0
+        };
+        let want = [
+            r * phi.sin(),
+            r * phi.cos() * theta.cos(),
+            r * phi.cos() * theta.sin(),
+        ];
+        let got = [c.x[j] as f64, c.y[j] as f64, c.z[j] as f64];
+        for k in 0..3 {
+            assert!(
+                (got[k] - want[k]).abs() < 2e-6,
+                "{name}: point {j} (scan {}, beam {i}) axis {k}: {} vs {}",
+                si[j],
+                got[k],
+                want[k]
+            );
+        }
+        assert!((c.range_m.as_ref().unwrap()[j] as f64 - r).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn lms111_lms511_and_tim781s_decode_point_for_point() {
+    for (name, family, scans, beams, hz) in [
+        ("20210302_lms111.pcapng.json", "LMS1xx", 172, 541, 50.0),
+        ("20210301_lms511.pcapng.json", "LMS5xx", 136, 1141, 25.0),
+        (
+            "20210125-tim781s-scandata.pcapng.json",
+            "TiM",
+            140,
+            811,
+            15.0,
+        ),
+    ] {
+        let raws = independent_reading(name);
+        assert_eq!(raws.len(), scans, "{name}");
+        let out = decode(name, json!({ "device": family.to_lowercase() }));
+        let s = &out.summary;
+        assert_eq!(s["scans"], scans);
+        assert_eq!(s["beams_per_scan"], json!([beams as f64]), "{name}");
+        assert_eq!(s["scan_frequency_hz"], json!([hz]), "{name}");
+        assert_eq!(s["multi_layer"], false);
+        assert_eq!(s["echoes"], 1);
+        assert_eq!(s["encoder"], false);
+        assert_eq!(s["device"]["family"], family);
+        assert_eq!(s["beams"], (scans * beams) as u64);
+        let zeros: usize = raws
+            .iter()
+            .map(|r| r.dist.iter().filter(|&&d| d == 0).count())
+            .sum();
+        assert_eq!(s["drops"]["no_echo"], zeros as u64, "{name}");
+        check_points(name, &out, &raws, false);
+        let c = out.cloud.as_ref().unwrap();
+        assert!(
+            c.layer.is_none() && c.echo.is_none(),
+            "{name}: one plane, one echo"
+        );
+    }
+}
+
+#[test]
+fn the_device_is_named_from_the_recordings_own_answers() {
+    // No option: the LMS111 recording has no DeviceIdent (unidentified, firmware known),
+    // the MRS1104 one names itself.
+    let lms = decode("20210302_lms111.pcapng.json", json!({}));
+    let d = &lms.summary["device"];
+    assert_eq!(d["family"], Value::Null);
+    assert_eq!(d["firmware"], "V1.80.2  ");
+    assert_eq!(d["serial_number"], 18090362);
+    assert_eq!(d["location_name"], "not defined");
+    let mrs = decode(
+        "20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json",
+        json!({}),
+    );
+    let d = &mrs.summary["device"];
+    assert_eq!(d["family"], "MRS1000");
+    assert_eq!(d["device_ident"], "MRS1xxxx");
+    assert_eq!(d["device_ident_version"], "1.0.0.0R");
+    assert_eq!(d["firmware"], "V 1.0.0");
+    assert_eq!(d["serial_number_answer"], "17100001");
+    assert_eq!(d["serial_number"], 17100001);
+    let headline = mrs.summary["headline"].as_str().unwrap();
+    assert!(
+        headline.starts_with("MRS1000 (firmware V 1.0.0, serial 17100001), CoLa-B")
+            && headline.contains("4 layers")
+            && headline.contains("1722 no echo"),
+        "{headline}"
+    );
+}
+
+#[test]
+fn mrs1104_layers_are_placed_by_their_elevation_with_their_own_beam_time() {
+    let name = "20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json";
+    let raws = independent_reading(name);
+    assert_eq!(raws.len(), 96);
+    let out = decode(name, json!({}));
+    check_points(name, &out, &raws, true);
+    let s = &out.summary;
+    assert_eq!(s["multi_layer"], true);
+    let layers = s["layers"].as_array().unwrap();
+    let elevations: Vec<f64> = layers
+        .iter()
+        .map(|l| l["elevation_deg"].as_f64().unwrap())
+        .collect();
+    assert_eq!(elevations, vec![-2.5, 0.0, 2.5, 5.0]);
+    for l in layers {
+        assert_eq!(l["telegrams"], 24);
+        // Each layer comes back every 80.4 ms (four layers of 20 ms telegrams).
+        let p = l["median_period_s"].as_f64().unwrap();
+        assert!((0.0800..0.0810).contains(&p), "{p}");
+    }
+    let c = out.cloud.as_ref().unwrap();
+    let (t, si, bi, layer) = (
+        c.time_s.as_ref().unwrap(),
+        c.scan_index.as_ref().unwrap(),
+        c.beam_index.as_ref().unwrap(),
+        c.layer.as_ref().unwrap(),
+    );
+    for j in (0..c.len()).step_by(97) {
+        let raw = &raws[si[j] as usize];
+        // Beam time: the telegram's stamp plus the beam index over its 18 kHz.
+        assert_eq!(raw.measurement_frequency, 180);
+        let want = raw.time_us as f64 * 1e-6 + bi[j] as f64 / 18_000.0;
+        assert!((t[j] - want).abs() < 1e-9, "{} vs {want}", t[j]);
+        let want_layer = match raw.layer {
+            250 => 0,
+            0 => 1,
+            -250 => 2,
+            _ => 3,
+        };
+        assert_eq!(layer[j], want_layer);
+    }
+}
