@@ -47,7 +47,7 @@ fn independent_reading(name: &str) -> Vec<Raw> {
             .split(':')
             .map(|h| u8::from_str_radix(h, 16).unwrap())
             .collect();
-        if !b.get(8..24).is_some_and(|c| c == b"sSN LMDscandata ") || !seen.insert(b.clone()) {
+        if b.get(8..24).is_none_or(|c| c != b"sSN LMDscandata ") || !seen.insert(b.clone()) {
             continue;
         }
         assert_eq!(be16(&b, 60), 0, "no encoder in the bundled recordings");
