@@ -1,9 +1,10 @@
 name: inspect
 description: >
   The quickest look at a scanner recording: decode the capture (raw CoLa-A/CoLa-B stream or
-  sick_scan_xd .pcapng.json), deskew every beam with its own platform angle, dump the cloud
-  in frame R as LAS. The report carries the decode statistics (telegrams by name, dropped,
-  duplicates, counter gaps, zero ranges) and the deskew counts.
+  text log, sick_scan_xd .pcapng.json, pcap or pcapng; docs/sick-data.md), deskew every beam
+  with its own platform angle, dump the cloud in frame R as LAS. The report carries the
+  decode summary (device, channels, layers, echoes, telegrams by name, dropped, duplicates,
+  counter gaps, drops by reason) and the deskew counts.
   The platform angle comes from `encoder` (CSV time_us,alpha_deg) if given, else from the
   telegram encoder block if `ticks_per_rev` is set, else from the constant `rate_deg_s`.
 params:

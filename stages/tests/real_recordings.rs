@@ -179,12 +179,10 @@ fn the_device_is_named_from_the_recordings_own_answers() {
     assert_eq!(d["firmware"], "V 1.0.0");
     assert_eq!(d["serial_number_answer"], "17100001");
     assert_eq!(d["serial_number"], 17100001);
-    let headline = mrs.summary["headline"].as_str().unwrap();
-    assert!(
-        headline.starts_with("MRS1000 (firmware V 1.0.0, serial 17100001), CoLa-B")
-            && headline.contains("4 layers")
-            && headline.contains("1722 no echo"),
-        "{headline}"
+    // The line `bedscan run` prints, as docs/sick-data.md "The decode summary" shows it.
+    assert_eq!(
+        mrs.summary["headline"],
+        "MRS1000 (firmware V 1.0.0, serial 17100001), CoLa-B in a sick_scan_xd .pcapng.json; 96 scans x 1101 beams from -47.5 deg by 0.25 deg, 50 Hz; 4 layers; DIST1 16-bit; 1 echo(es) (first); no encoder; 103974 points, dropped: 1722 no echo, 0 below 0.05 m"
     );
 }
 
