@@ -200,7 +200,7 @@ mod tests {
     }
 
     /// What a stream may hold: scans of either dialect, retransmissions, other telegrams,
-    /// garbage, corrupted and cut frames.
+    /// garbage, corrupted and cut frames, white space between frames (a text log).
     #[derive(Clone, Debug)]
     enum Part {
         Scan(u16, Dialect),
@@ -211,6 +211,8 @@ mod tests {
         Corrupt(u16, Dialect, u16, u8),
         /// A scan frame cut short.
         Cut(u16, Dialect, u16),
+        /// White space between frames, as a text log has it (line breaks, CR LF, blanks).
+        Space(Vec<u8>),
     }
 
     fn frame(k: u16, d: Dialect) -> Vec<u8> {
@@ -241,6 +243,7 @@ mod tests {
                     let f = frame(*k, *d);
                     out.extend_from_slice(&f[..*at as usize % f.len()]);
                 }
+                Part::Space(w) => out.extend_from_slice(w),
             }
         }
         out
@@ -259,6 +262,8 @@ mod tests {
                 .prop_map(Part::Garbage),
             1 => (0u16..200, dialect(), any::<u16>(), any::<u8>()).prop_map(|(k, d, a, x)| Part::Corrupt(k, d, a, x)),
             1 => (0u16..200, dialect(), any::<u16>()).prop_map(|(k, d, a)| Part::Cut(k, d, a)),
+            2 => prop::collection::vec(prop_oneof![Just(b'\n'), Just(b'\r'), Just(b' '), Just(b'\t')], 1..4)
+                .prop_map(Part::Space),
         ]
     }
 

@@ -229,3 +229,100 @@ fn mrs1104_layers_are_placed_by_their_elevation_with_their_own_beam_time() {
         assert_eq!(layer[j], want_layer);
     }
 }
+
+/// RMS and largest distance of points to their least-squares plane, and its unit normal.
+fn plane_fit(points: &[[f64; 3]]) -> (f64, f64, nalgebra::Vector3<f64>) {
+    let n = points.len() as f64;
+    let c = points.iter().fold(nalgebra::Vector3::zeros(), |s, p| {
+        s + nalgebra::Vector3::from(*p)
+    }) / n;
+    let cov = points.iter().fold(nalgebra::Matrix3::zeros(), |s, p| {
+        let d = nalgebra::Vector3::from(*p) - c;
+        s + d * d.transpose()
+    });
+    let eig = cov.symmetric_eigen();
+    let k = eig.eigenvalues.imin();
+    let normal = eig.eigenvectors.column(k).into_owned();
+    let d: Vec<f64> = points
+        .iter()
+        .map(|p| (nalgebra::Vector3::from(*p) - c).dot(&normal))
+        .collect();
+    let rms = (d.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    (rms, d.iter().fold(0.0, |m, x| m.max(x.abs())), normal)
+}
+
+/// The flat wall 1.1..1.4 m in front of the MRS1104 (beams 190..230, SICK angle 0..10 deg),
+/// seen by all four layers in all 96 telegrams: its points, as decoded, lie on one plane
+/// within the beams' own noise, and that plane is the wall, not the scan plane (the layers
+/// spread 17 cm along x0 and the normal is perpendicular to x0). The same ranges placed with
+/// half or one and a half times each layer's elevation fit worse; with no elevation (the old
+/// decoder) they collapse into the scan plane x0 = 0. Flipping the elevations' sign mirrors
+/// the cloud across the scan plane and fits exactly as well: planarity checks that the
+/// elevations are applied with the right magnitude, not their sign (docs/sick-data.md).
+#[test]
+fn mrs1104_one_flat_wall_seen_by_all_four_layers_fits_one_plane() {
+    let out = decode(
+        "20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json",
+        json!({}),
+    );
+    let c = out.cloud.as_ref().unwrap();
+    let elevation: Vec<f64> = out.summary["layers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["elevation_deg"].as_f64().unwrap().to_radians())
+        .collect();
+    let (bi, layer, range) = (
+        c.beam_index.as_ref().unwrap(),
+        c.layer.as_ref().unwrap(),
+        c.range_m.as_ref().unwrap(),
+    );
+    let wall: Vec<usize> = (0..c.len())
+        .filter(|&j| (190..230).contains(&bi[j]))
+        .collect();
+    assert_eq!(wall.len(), 3840, "every beam of the window hit the wall");
+    let mut per_layer = [0usize; 4];
+    wall.iter().for_each(|&j| per_layer[layer[j] as usize] += 1);
+    assert_eq!(per_layer, [960; 4]);
+    let decoded: Vec<[f64; 3]> = wall
+        .iter()
+        .map(|&j| [c.x[j] as f64, c.y[j] as f64, c.z[j] as f64])
+        .collect();
+    // The same range and beam angle with each layer's elevation scaled by `k`.
+    let placed = |k: f64| -> Vec<[f64; 3]> {
+        wall.iter()
+            .map(|&j| {
+                let (r, phi) = (range[j] as f64, k * elevation[layer[j] as usize]);
+                let theta = (c.z[j] as f64).atan2(c.y[j] as f64);
+                [
+                    r * phi.sin(),
+                    r * phi.cos() * theta.cos(),
+                    r * phi.cos() * theta.sin(),
+                ]
+            })
+            .collect()
+    };
+    let (rms, max, normal) = plane_fit(&decoded);
+    assert!(rms < 2.0e-3 && max < 10e-3, "rms {rms} max {max}");
+    assert!(normal.x.abs() < 0.05, "the wall's normal {normal}");
+    let x_span = decoded.iter().map(|p| p[0]).fold(f64::MIN, f64::max)
+        - decoded.iter().map(|p| p[0]).fold(f64::MAX, f64::min);
+    assert!(x_span > 0.15, "the layers spread {x_span} m along x0");
+    eprintln!(
+        "MRS1104 wall, {} points: plane rms {:.3} mm, max {:.2} mm, normal {:.3?}, x0 span {:.3} m",
+        wall.len(),
+        rms * 1e3,
+        max * 1e3,
+        normal.as_slice(),
+        x_span
+    );
+    for k in [0.5, 1.5] {
+        let (worse, _, _) = plane_fit(&placed(k));
+        eprintln!("  elevations x {k}: plane rms {:.3} mm", worse * 1e3);
+        assert!(worse > 1.03 * rms, "elevation x {k}: rms {worse} vs {rms}");
+    }
+    let (_, _, flat_normal) = plane_fit(&placed(0.0));
+    assert!(flat_normal.x.abs() > 0.999, "no elevation: the scan plane");
+    let (mirrored, _, _) = plane_fit(&placed(-1.0));
+    assert!((mirrored - rms).abs() < 1e-6, "{mirrored} vs {rms}");
+}
