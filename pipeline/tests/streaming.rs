@@ -61,6 +61,8 @@ fn table_of(xs: &[f32], first: u32) -> Vec<ScanInfo> {
             time_s: (first + k) as f64,
             beam_dt_s: 0.0,
             encoder_ticks: None,
+            layer: 0,
+            elevation_deg: 0.0,
         })
         .collect()
 }

@@ -171,7 +171,8 @@ pub fn record(
                     let at = DecodeError {
                         telegram_index: stats.frames - 1,
                         byte_offset: stats.bytes - frame.len() as u64 + e.offset as u64,
-                        entry: None,
+                        location: None,
+                        line_column: None,
                         kind: e.kind,
                     };
                     stats.first_bad_frame = Some(at.to_string());

@@ -284,6 +284,8 @@ mod tests {
             time_s,
             beam_dt_s: 0.0,
             encoder_ticks: Some(k as i64 * 100),
+            layer: 0,
+            elevation_deg: 0.0,
         }
     }
 
