@@ -75,12 +75,12 @@ impl Family {
         0.05
     }
 
-    /// The family of a `DeviceIdent` name, or why the device is refused.
+    /// The family of a `DeviceIdent` (or `DItype`) name, or why the device is refused.
     pub fn from_device_ident(name: &str) -> Result<Option<Family>, String> {
         let n = name.trim().to_ascii_uppercase();
         let refuse = |what: &str| {
             Err(format!(
-                "the capture's DeviceIdent says {name:?}: {what} is not supported"
+                "the device names itself {name:?} (its DeviceIdent or DItype answer): {what} is not supported"
             ))
         };
         if let Some(rest) = n.strip_prefix("LMS") {
@@ -154,6 +154,9 @@ pub struct DeviceAnswers {
     /// `sRA DeviceIdent`: device type and its version string.
     pub device_ident: Option<String>,
     pub device_ident_version: Option<String>,
+    /// `sRA DItype`: the device type, as other SICK devices (the RMS radars, newer TiM and
+    /// LMS firmware) answer it instead of or besides `DeviceIdent`.
+    pub device_type: Option<String>,
     /// `sRA FirmwareVersion`.
     pub firmware: Option<String>,
     /// `sRA SerialNumber` (text, as the device answers it).
@@ -171,6 +174,7 @@ impl DeviceAnswers {
                 self.device_ident = s.next();
                 self.device_ident_version = s.next();
             }
+            "sRA DItype" => self.device_type = s.next(),
             "sRA FirmwareVersion" => self.firmware = s.next(),
             "sRA SerialNumber" => self.serial_number = s.next(),
             "sRA LocationName" => self.location_name = s.next(),
@@ -178,11 +182,25 @@ impl DeviceAnswers {
         }
     }
 
+    /// The device's own name for its type and the answer that gave it: `DeviceIdent`, else
+    /// `DItype`.
+    pub fn type_name(&self) -> Option<(&'static str, &str)> {
+        match (&self.device_ident, &self.device_type) {
+            (Some(n), _) => Some(("DeviceIdent", n.as_str())),
+            (None, Some(n)) => Some(("DItype", n.as_str())),
+            (None, None) => None,
+        }
+    }
+
     /// Answer telegrams whose strings [`take`](Self::take) keeps.
     pub(crate) fn wants(name: &str) -> bool {
         matches!(
             name,
-            "sRA DeviceIdent" | "sRA FirmwareVersion" | "sRA SerialNumber" | "sRA LocationName"
+            "sRA DeviceIdent"
+                | "sRA DItype"
+                | "sRA FirmwareVersion"
+                | "sRA SerialNumber"
+                | "sRA LocationName"
         )
     }
 }
@@ -245,15 +263,18 @@ pub fn identify(
     layer_values: &[i16],
     option: Option<Family>,
 ) -> Result<Identification, String> {
-    let from_ident = match &answers.device_ident {
-        Some(name) => Family::from_device_ident(name)?.map(|f| (f, name.clone())),
-        None => None,
+    let (answer, from_ident) = match answers.type_name() {
+        Some((answer, name)) => (
+            answer,
+            Family::from_device_ident(name)?.map(|f| (f, name.to_string())),
+        ),
+        None => ("DeviceIdent", None),
     };
     if let Some(f) = option {
         if let Some((g, name)) = &from_ident {
             if *g != f {
                 return Err(format!(
-                    "option `device: {}` contradicts the capture's DeviceIdent {name:?} ({}); remove the option or fix it",
+                    "option `device: {}` contradicts the capture's {answer} {name:?} ({}); remove the option or fix it",
                     f.name().to_ascii_lowercase(),
                     g.name()
                 ));
@@ -267,7 +288,7 @@ pub fn identify(
     if let Some((f, name)) = from_ident {
         return Ok(Identification {
             family: Some(f),
-            identified_by: format!("DeviceIdent answer {name:?}"),
+            identified_by: format!("{answer} answer {name:?}"),
         });
     }
     let mrs1000 = [250i16, 0, -250, -500];
@@ -280,9 +301,9 @@ pub fn identify(
     }
     Ok(Identification {
         family: None,
-        identified_by: match &answers.device_ident {
-            Some(name) => format!("DeviceIdent {name:?} names no family bedscan knows"),
-            None => "the capture holds no DeviceIdent answer".into(),
+        identified_by: match answers.type_name() {
+            Some((answer, name)) => format!("{answer} {name:?} names no family bedscan knows"),
+            None => "the capture holds no DeviceIdent or DItype answer".into(),
         },
     })
 }
@@ -290,6 +311,24 @@ pub fn identify(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_ditype_answer_names_the_device_when_deviceident_is_missing() {
+        let mut a = DeviceAnswers::default();
+        a.take("sRA DItype", vec!["RMS2731C-636111".into()]);
+        let e = identify(&a, &[0], None).unwrap_err();
+        assert!(e.contains("RMS2731C") && e.contains("RMS radar"), "{e}");
+        a.take("sRA DItype", vec!["TiM871S".into()]);
+        let id = identify(&a, &[0], None).unwrap();
+        assert_eq!(id.family, Some(Family::Tim));
+        assert_eq!(id.identified_by, "DItype answer \"TiM871S\"");
+        // DeviceIdent wins over DItype.
+        a.take("sRA DeviceIdent", vec!["LMS5xx".into(), "1.0".into()]);
+        assert_eq!(
+            identify(&a, &[0], None).unwrap().family,
+            Some(Family::Lms5xx)
+        );
+    }
 
     #[test]
     fn device_ident_names_map_to_families() {

@@ -869,6 +869,7 @@ impl DecodeSick {
             "identified_by": p.id.identified_by,
             "device_ident": cap.device.device_ident,
             "device_ident_version": cap.device.device_ident_version,
+            "device_type": cap.device.device_type,
             "firmware": cap.device.firmware,
             "serial_number": first.serial_number,
             "serial_number_answer": cap.device.serial_number,
@@ -1086,8 +1087,18 @@ impl DecodeSick {
             return Err(StageError::file(
                 self.path(),
                 format!(
-                    "no LMDscandata telegram in {} bytes ({})",
+                    "no LMDscandata telegram in {} bytes ({}{})",
                     cap.stats.bytes,
+                    match cap.device.type_name() {
+                        Some((answer, name)) => {
+                            let why = match Family::from_device_ident(name) {
+                                Err(e) => e,
+                                Ok(_) => format!("its {answer} answer says {name:?}"),
+                            };
+                            format!("{why}; ")
+                        }
+                        None => String::new(),
+                    },
                     if cap.stats.telegrams_by_name.is_empty() {
                         "no telegram at all".to_string()
                     } else {
@@ -1335,6 +1346,40 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(e.contains("`device`") && e.contains("contradicts"), "{e}");
+    }
+
+    #[test]
+    fn a_ditype_answer_names_the_device_through_the_capture() {
+        // An RMS radar answers DItype (CoLa-A string: hex length 0xF, then the name) and
+        // sends no LMDscandata: the error says what the device is.
+        let answer = bedscan_sick::frame_payload(b"sRA DItype F RMS2731C-636111", Dialect::ColaA);
+        let e = run_on(&answer, json!({})).err().unwrap().to_string();
+        assert!(
+            e.contains("no LMDscandata telegram")
+                && e.contains("RMS2731C")
+                && e.contains("RMS radar"),
+            "{e}"
+        );
+        // With scans after it, the RMS is still refused by name, never decoded.
+        let mut bytes = answer.clone();
+        let mut s = ScanData::lms1xx_template();
+        s.channels_16bit = vec![Channel::new("DIST1", 0, 5000, vec![1000])];
+        encode_scan_into(&s, Dialect::ColaA, &mut bytes).unwrap();
+        let e = run_on(&bytes, json!({})).err().unwrap().to_string();
+        assert!(
+            e.contains("RMS radar") && e.contains("not supported"),
+            "{e}"
+        );
+        // A TiM that answers only DItype is named by it in the summary.
+        let mut bytes = bedscan_sick::frame_payload(b"sRA DItype E TiM561-2050101", Dialect::ColaA);
+        encode_scan_into(&s, Dialect::ColaA, &mut bytes).unwrap();
+        let out = run_on(&bytes, json!({})).unwrap();
+        assert_eq!(out.summary["device"]["family"], "TiM");
+        assert_eq!(out.summary["device"]["device_type"], "TiM561-2050101");
+        assert_eq!(
+            out.summary["device"]["identified_by"],
+            "DItype answer \"TiM561-2050101\""
+        );
     }
 
     /// Two echoes with remissions: beam 0 (1 m weak, 4 m strong), beam 1 (only a 2 mm
