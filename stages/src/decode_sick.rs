@@ -350,6 +350,27 @@ struct ChannelSeen {
     telegrams: u64,
 }
 
+/// The channels a capture sends, as the errors that need another channel list them.
+fn channels_sent(channels: &BTreeMap<String, ChannelSeen>) -> String {
+    if channels.is_empty() {
+        "none".into()
+    } else {
+        channels
+            .iter()
+            .map(|(n, s)| format!("{n} ({}-bit)", s.bits))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
+/// Where a scan's telegram sits in the capture, as errors name it.
+fn at(rec: &ScanRecord) -> String {
+    format!(
+        "telegram {} at byte offset {}",
+        rec.telegram_index, rec.byte_offset
+    )
+}
+
 impl DecodeSick {
     fn options(&self) -> DecodeOptions {
         DecodeOptions {
@@ -392,12 +413,6 @@ impl DecodeSick {
         device: &DeviceAnswers,
     ) -> Result<ScanContext, StageError> {
         let config = &self.config;
-        let at = |rec: &ScanRecord| {
-            format!(
-                "telegram {} at byte offset {}",
-                rec.telegram_index, rec.byte_offset
-            )
-        };
         // The channels every telegram sends (for the summary and for the errors that list
         // them), and the layer-angle values.
         let mut channels: BTreeMap<String, ChannelSeen> = BTreeMap::new();
@@ -445,21 +460,10 @@ impl DecodeSick {
             }
             layer_values.insert(rec.scan.layer_angle_raw());
         }
-        let sent = || -> String {
-            if channels.is_empty() {
-                "none".into()
-            } else {
-                channels
-                    .iter()
-                    .map(|(n, s)| format!("{n} ({}-bit)", s.bits))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            }
-        };
         if !channels.keys().any(|n| n.starts_with("DIST")) {
             return Err(self.fail(format!(
                 "the telegrams carry no range channel (DIST1..DIST5); channels sent: {}",
-                sent()
+                channels_sent(&channels)
             )));
         }
         let distinct: Vec<i16> = layer_values.iter().rev().copied().collect();
@@ -507,12 +511,6 @@ impl DecodeSick {
         ctx: &ScanContext,
     ) -> Result<BuiltScans, StageError> {
         let config = &self.config;
-        let at = |rec: &ScanRecord| {
-            format!(
-                "telegram {} at byte offset {}",
-                rec.telegram_index, rec.byte_offset
-            )
-        };
         let ScanContext {
             channels,
             distinct,
@@ -523,17 +521,6 @@ impl DecodeSick {
             ..
         } = ctx;
         let (multi_layer, min_range, max_echoes) = (*multi_layer, *min_range, *max_echoes);
-        let sent = || -> String {
-            if channels.is_empty() {
-                "none".into()
-            } else {
-                channels
-                    .iter()
-                    .map(|(n, s)| format!("{n} ({}-bit)", s.bits))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            }
-        };
         let mut geometry: HashMap<(i32, u16, usize), Directions> = HashMap::new();
         let mut dirs_of = |c: &Channel| {
             geometry
@@ -582,7 +569,7 @@ impl DecodeSick {
                                 at(rec),
                                 e.dist.name,
                                 e.number,
-                                sent()
+                                channels_sent(channels)
                             ),
                         ))
                     }
