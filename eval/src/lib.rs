@@ -351,6 +351,14 @@ pub(crate) fn encoder_sets(dir: &Path, truth: &bedscan_sim::truth::Truth) -> Vec
     sets
 }
 
+/// Where an evaluation keeps its recordings: `work`, or a new temporary directory (removed
+/// when the returned guard drops; keep it alive for the evaluation).
+pub fn work_dir(work: Option<PathBuf>) -> Result<(tempfile::TempDir, PathBuf), String> {
+    let temp = tempfile::tempdir().map_err(|e| format!("cannot create a work directory: {e}"))?;
+    let work = work.unwrap_or_else(|| temp.path().to_path_buf());
+    Ok((temp, work))
+}
+
 /// Runs the evaluation: every scene is simulated (and calibrated) once, then measured by
 /// each segmenter.
 pub fn evaluate(

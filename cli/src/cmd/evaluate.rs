@@ -133,10 +133,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
 
 /// `--work DIR`, or a temporary directory (kept alive by the returned guard).
 fn work_dir(work: Option<PathBuf>) -> Result<(tempfile::TempDir, PathBuf), Failure> {
-    let temp = tempfile::tempdir()
-        .map_err(|e| Failure::run(format!("cannot create a work directory: {e}")))?;
-    let work = work.unwrap_or_else(|| temp.path().to_path_buf());
-    Ok((temp, work))
+    bedscan_eval::work_dir(work).map_err(Failure::run)
 }
 
 /// JSON with `--json`, else the text table.

@@ -16,6 +16,12 @@ use super::{Instance, Plugin, PluginError, RawResult};
 
 /// Runs the worker until the host closes the socket on stdin. For a program's `main`.
 pub fn main() -> ExitCode {
+    ExitCode::from(serve())
+}
+
+/// [`main`] as a plain exit status, for an embedding that ends the process itself (the
+/// Python bindings' worker runs inside an interpreter).
+pub fn serve() -> u8 {
     let stdin = std::io::stdin();
     let is_socket = rustix::fs::fstat(stdin.as_fd())
         .map(|s| rustix::fs::FileType::from_raw_mode(s.st_mode) == rustix::fs::FileType::Socket)
@@ -24,7 +30,7 @@ pub fn main() -> ExitCode {
         eprintln!(
             "this is bedscan's plugin worker: bedscan starts it for `isolation: process` plugins; it is not run by hand"
         );
-        return ExitCode::from(2);
+        return 2;
     }
     // SAFETY: fd 0 is a socket (checked) that nothing else in this process uses.
     let sock = unsafe { UnixStream::from_raw_fd(stdin.as_fd().as_raw_fd()) };
@@ -33,16 +39,16 @@ pub fn main() -> ExitCode {
     loop {
         let (request, _, fd) = match wire::recv::<Request>(&sock, None, 0) {
             Ok(message) => message,
-            Err(RecvError::Closed) => return ExitCode::SUCCESS,
+            Err(RecvError::Closed) => return 0,
             Err(e) => {
                 eprintln!("bedscan plugin worker: cannot read the host's request: {e:?}");
-                return ExitCode::from(3);
+                return 3;
             }
         };
         let (reply, payload) = worker.handle(request, fd);
         if wire::send(&sock, &reply, &payload, None).is_err() {
             // The host is gone: nothing left to answer.
-            return ExitCode::SUCCESS;
+            return 0;
         }
     }
 }
