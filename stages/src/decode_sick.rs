@@ -833,8 +833,10 @@ impl DecodeSick {
                 .min_by_key(|c| c.name.clone())
         }
         let beams = distinct(&|r| first_dist(r).map(|c| c.data.len() as f64));
-        let starts = distinct(&|r| first_dist(r).map(|c| c.start_angle as f64 * 1e-4));
-        let steps = distinct(&|r| first_dist(r).map(|c| c.angle_step as f64 * 1e-4));
+        // Divided, not multiplied by 1e-4: the nearest double to the wire's decimal
+        // (0.3333, not 0.33330000000000004), as the summary and its headline show it.
+        let starts = distinct(&|r| first_dist(r).map(|c| c.start_angle as f64 / 1e4));
+        let steps = distinct(&|r| first_dist(r).map(|c| c.angle_step as f64 / 1e4));
         let scan_hz = distinct(&|r| Some(r.scan.scan_frequency_hz()));
         let shot_hz = distinct(&|r| Some(r.scan.measurement_frequency_hz()));
         let dt_us = {
@@ -1074,8 +1076,17 @@ impl DecodeSick {
             return Err(StageError::file(
                 self.path(),
                 format!(
-                    "no LMDscandata telegram in {} bytes ({}{})",
+                    "no LMDscandata telegram in {} bytes ({}{}{})",
                     cap.stats.bytes,
+                    match cap.stats.telegrams_by_name.get("sSN LMDscandatamon") {
+                        // A TiM-S's monitoring output (sick_scan_xd's fieldset recordings):
+                        // laid out like scan data, but sick_scan_xd ignores it and no source
+                        // here says what its beams mean, so it is refused, not guessed.
+                        Some(k) => format!(
+                            "its {k} sSN LMDscandatamon telegrams are a TiM-S's monitoring output, which bedscan does not decode (nor does sick_scan_xd): have the scanner send LMDscandata (sEN LMDscandata 1); "
+                        ),
+                        None => String::new(),
+                    },
                     match cap.device.type_name() {
                         Some((answer, name)) => {
                             let why = match Family::from_device_ident(name) {
@@ -1366,6 +1377,23 @@ mod tests {
         assert_eq!(
             out.summary["device"]["identified_by"],
             "DItype answer \"TiM561-2050101\""
+        );
+    }
+
+    #[test]
+    fn monitoring_data_alone_is_refused_by_name() {
+        // sick_scan_xd's TiM781S fieldset recording sends only sSN LMDscandatamon.
+        let mut bytes = Vec::new();
+        for _ in 0..2 {
+            bytes.extend(bedscan_sick::frame_payload(
+                b"sSN LMDscandatamon \x00\x01",
+                Dialect::ColaB,
+            ));
+        }
+        let e = run_on(&bytes, json!({})).err().unwrap().to_string();
+        assert!(
+            e.contains("its 2 sSN LMDscandatamon telegrams") && e.contains("sEN LMDscandata 1"),
+            "{e}"
         );
     }
 
