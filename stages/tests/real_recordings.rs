@@ -14,15 +14,39 @@ fn recording(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// One scan telegram read by hand: the fields the cloud depends on.
+/// One channel of a scan telegram read by hand.
 #[derive(Debug)]
-struct Raw {
-    layer: i16,
-    time_us: u32,
-    measurement_frequency: u32,
+struct RawChannel {
+    name: String,
     start: i32,
     step: u16,
+    data: Vec<u16>,
+}
+
+/// One scan telegram read by hand: the fields the cloud and the summary depend on.
+#[derive(Debug)]
+struct Raw {
+    version: u16,
+    serial: u32,
+    telegram_counter: u16,
+    scan_counter: u16,
+    layer: i16,
+    time_us: u32,
+    scan_frequency: u32,
+    measurement_frequency: u32,
+    encoders: u16,
+    channels_16: Vec<RawChannel>,
+    channels_8: Vec<RawChannel>,
+    /// DIST1 (asserted to be the first 16-bit channel), as `dist` of the old reading.
     dist: Vec<u16>,
+}
+
+impl Raw {
+    fn channel(&self, name: &str) -> Option<(&RawChannel, u8)> {
+        (self.channels_16.iter().map(|c| (c, 16)))
+            .chain(self.channels_8.iter().map(|c| (c, 8)))
+            .find(|(c, _)| c.name == name)
+    }
 }
 
 fn be16(b: &[u8], o: usize) -> u16 {
@@ -32,34 +56,147 @@ fn be32(b: &[u8], o: usize) -> u32 {
     u32::from_be_bytes(b[o..o + 4].try_into().unwrap())
 }
 
-/// The scan telegrams of a `.pcapng.json`, read with the frame offsets of the spec (valid
-/// for telegrams without encoder, the case of every bundled recording: asserted), without
-/// duplicates.
-fn independent_reading(name: &str) -> Vec<Raw> {
+/// The channels of one block (16- or 8-bit values) from byte `o`: count, then per channel
+/// name (5), scale (4), offset (4), start (4), step (2), count (2), values. Returns the
+/// channels and the offset after them.
+fn read_channels(b: &[u8], mut o: usize, width: usize) -> (Vec<RawChannel>, usize) {
+    let n = be16(b, o);
+    o += 2;
+    let mut out = vec![];
+    for _ in 0..n {
+        let name = String::from_utf8(b[o..o + 5].to_vec()).unwrap();
+        // Every bundled recording: scale factor 1.0 (3F800000), offset 0.
+        assert_eq!(be32(b, o + 5), 0x3F80_0000, "{name}: scale factor 1");
+        assert_eq!(be32(b, o + 9), 0, "{name}: offset 0");
+        let start = be32(b, o + 13) as i32;
+        let step = be16(b, o + 17);
+        let count = be16(b, o + 19) as usize;
+        o += 21;
+        let data = (0..count)
+            .map(|i| match width {
+                16 => be16(b, o + 2 * i),
+                _ => b[o + i] as u16,
+            })
+            .collect();
+        o += count * width / 8;
+        out.push(RawChannel {
+            name,
+            start,
+            step,
+            data,
+        });
+    }
+    (out, o)
+}
+
+/// The CoLa-B frames of a `.pcapng.json`: each entry's `tcp.payload` as bytes.
+fn frames(name: &str) -> Vec<Vec<u8>> {
+    if name.ends_with(".pcapng") {
+        return pcapng_frames(name);
+    }
     let json: Value = serde_json::from_slice(&std::fs::read(recording(name)).unwrap()).unwrap();
+    json.as_array()
+        .unwrap()
+        .iter()
+        .map(|entry| {
+            let hex = entry["_source"]["layers"]["tcp"]["tcp.payload"]
+                .as_str()
+                .unwrap();
+            hex.split(':')
+                .map(|h| u8::from_str_radix(h, 16).unwrap())
+                .collect()
+        })
+        .collect()
+}
+
+/// The CoLa-B frames the scanner (TCP port 2112) sent in a little-endian pcapng of
+/// Ethernet/IPv4 packets (sick_scan_xd's `test.pcapng`): its enhanced packet blocks'
+/// TCP payloads placed by sequence number (the first copy of a byte wins), then cut by
+/// each frame's length field.
+fn pcapng_frames(name: &str) -> Vec<Vec<u8>> {
+    let d = std::fs::read(recording(name)).unwrap();
+    let le32 = |o: usize| u32::from_le_bytes(d[o..o + 4].try_into().unwrap()) as usize;
+    assert_eq!(le32(8), 0x1A2B_3C4D, "little-endian section");
+    let mut segments = std::collections::BTreeMap::new();
+    let mut o = 0;
+    while o + 8 <= d.len() {
+        let (kind, len) = (le32(o), le32(o + 4));
+        if kind == 6 {
+            let pkt = &d[o + 28..o + 28 + le32(o + 20)];
+            if pkt[12..14] == [8, 0] && pkt[14 + 9] == 6 {
+                let ip = &pkt[14..];
+                let ihl = (ip[0] & 15) as usize * 4;
+                let total = be16(ip, 2) as usize;
+                let tcp = &ip[ihl..total];
+                let off = (tcp[12] >> 4) as usize * 4;
+                if be16(tcp, 0) == 2112 && tcp.len() > off {
+                    segments
+                        .entry(be32(tcp, 4))
+                        .or_insert_with(|| tcp[off..].to_vec());
+                }
+            }
+        }
+        o += len;
+    }
+    let mut stream: Vec<u8> = vec![];
+    let mut next: Option<u32> = None;
+    for (seq, payload) in segments {
+        let skip = next.map_or(0, |n| n.saturating_sub(seq) as usize);
+        if skip < payload.len() {
+            stream.extend(&payload[skip..]);
+            next = Some(seq.wrapping_add(payload.len() as u32));
+        }
+    }
+    let mut out = vec![];
+    let mut i = 0;
+    while let Some(k) = stream[i..].windows(4).position(|w| w == [2, 2, 2, 2]) {
+        let start = i + k;
+        let end = start + be32(&stream, start + 4) as usize + 9;
+        if end > stream.len() {
+            break;
+        }
+        out.push(stream[start..end].to_vec());
+        i = end;
+    }
+    out
+}
+
+/// The scan telegrams of a `.pcapng.json` without duplicates, read in sequence with the
+/// field widths of the spec's CoLa-B table (docs/sick-data.md "Telegrams"), written here
+/// and not with the decoder: header at fixed offsets up to the encoder count (byte 60),
+/// then the encoder block, the 16-bit and the 8-bit channel blocks. The frame's length
+/// field and XOR checksum are checked.
+fn independent_reading(name: &str) -> Vec<Raw> {
     let mut seen = std::collections::HashSet::new();
     let mut out = vec![];
-    for entry in json.as_array().unwrap() {
-        let hex = entry["_source"]["layers"]["tcp"]["tcp.payload"]
-            .as_str()
-            .unwrap();
-        let b: Vec<u8> = hex
-            .split(':')
-            .map(|h| u8::from_str_radix(h, 16).unwrap())
-            .collect();
+    for b in frames(name) {
         if b.get(8..24).is_none_or(|c| c != b"sSN LMDscandata ") || !seen.insert(b.clone()) {
             continue;
         }
-        assert_eq!(be16(&b, 60), 0, "no encoder in the bundled recordings");
-        assert_eq!(&b[64..69], b"DIST1", "DIST1 is the first 16-bit channel");
-        let n = be16(&b, 83) as usize;
+        assert_eq!(b[..4], [2, 2, 2, 2]);
+        assert_eq!(be32(&b, 4) as usize + 9, b.len(), "length field");
+        let xor = b[8..b.len() - 1].iter().fold(0u8, |x, v| x ^ v);
+        assert_eq!(xor, b[b.len() - 1], "checksum");
+        let encoders = be16(&b, 60);
+        let (channels_16, o) = read_channels(&b, 62 + 6 * encoders as usize, 16);
+        let (channels_8, _) = read_channels(&b, o, 8);
+        assert_eq!(
+            channels_16[0].name, "DIST1",
+            "DIST1 is the first 16-bit channel"
+        );
         out.push(Raw {
+            version: be16(&b, 24),
+            serial: be32(&b, 28),
+            telegram_counter: be16(&b, 34),
+            scan_counter: be16(&b, 36),
             layer: be16(&b, 50) as i16,
             time_us: be32(&b, 38),
+            scan_frequency: be32(&b, 52),
             measurement_frequency: be32(&b, 56),
-            start: be32(&b, 77) as i32,
-            step: be16(&b, 81),
-            dist: (0..n).map(|i| be16(&b, 85 + 2 * i)).collect(),
+            encoders,
+            dist: channels_16[0].data.clone(),
+            channels_16,
+            channels_8,
         });
     }
     out
@@ -93,7 +230,9 @@ fn check_points(name: &str, out: &Output, raws: &[Raw], mrs: bool) {
         let raw = &raws[si[j] as usize];
         let i = bi[j] as usize;
         let r = raw.dist[i] as f64 / 1000.0;
-        let theta = ((raw.start as f64 + i as f64 * raw.step as f64) / 1e4).to_radians();
+        let d1 = &raw.channels_16[0];
+        let theta_deg = (d1.start as f64 + i as f64 * d1.step as f64) / 1e4;
+        let theta = theta_deg.to_radians();
         let phi = if mrs {
             (-(raw.layer as f64) / 100.0).to_radians()
         } else {
@@ -116,45 +255,17 @@ fn check_points(name: &str, out: &Output, raws: &[Raw], mrs: bool) {
             );
         }
         assert!((c.range_m.as_ref().unwrap()[j] as f64 - r).abs() < 1e-6);
-    }
-}
-
-#[test]
-fn lms111_lms511_and_tim781s_decode_point_for_point() {
-    for (name, family, scans, beams, hz) in [
-        ("20210302_lms111.pcapng.json", "LMS1xx", 172, 541, 50.0),
-        ("20210301_lms511.pcapng.json", "LMS5xx", 136, 1141, 25.0),
-        (
-            "20210125-tim781s-scandata.pcapng.json",
-            "TiM",
-            140,
-            811,
-            15.0,
-        ),
-    ] {
-        let raws = independent_reading(name);
-        assert_eq!(raws.len(), scans, "{name}");
-        let out = decode(name, json!({ "device": family.to_lowercase() }));
-        let s = &out.summary;
-        assert_eq!(s["scans"], scans);
-        assert_eq!(s["beams_per_scan"], json!([beams as f64]), "{name}");
-        assert_eq!(s["scan_frequency_hz"], json!([hz]), "{name}");
-        assert_eq!(s["multi_layer"], false);
-        assert_eq!(s["echoes"], 1);
-        assert_eq!(s["encoder"], false);
-        assert_eq!(s["device"]["family"], family);
-        assert_eq!(s["beams"], (scans * beams) as u64);
-        let zeros: usize = raws
-            .iter()
-            .map(|r| r.dist.iter().filter(|&&d| d == 0).count())
-            .sum();
-        assert_eq!(s["drops"]["no_echo"], zeros as u64, "{name}");
-        check_points(name, &out, &raws, false);
-        let c = out.cloud.as_ref().unwrap();
+        let angle = c.beam_angle_deg.as_ref().unwrap()[j] as f64;
         assert!(
-            c.layer.is_none() && c.echo.is_none(),
-            "{name}: one plane, one echo"
+            (angle - theta_deg).abs() < 1e-4,
+            "{name}: point {j} angle {angle}"
         );
+        // Remission: the raw RSSI1 value of the same beam, whatever its width.
+        match (raw.channel("RSSI1"), c.intensity.as_ref()) {
+            (Some((rssi, _)), Some(intensity)) => assert_eq!(intensity[j], rssi.data[i]),
+            (None, intensity) => assert!(intensity.is_none(), "{name}: no RSSI, no intensity"),
+            (Some(_), None) => panic!("{name}: RSSI1 sent, no intensity column"),
+        }
     }
 }
 
@@ -325,4 +436,339 @@ fn mrs1104_one_flat_wall_seen_by_all_four_layers_fits_one_plane() {
     assert!(flat_normal.x.abs() > 0.999, "no elevation: the scan plane");
     let (mirrored, _, _) = plane_fit(&placed(-1.0));
     assert!((mirrored - rms).abs() < 1e-6, "{mirrored} vs {rms}");
+}
+
+/// What data/sick/SOURCES.md (and the original's notes in the repository it came from) state
+/// of one recording, independently of bedscan: the reference its decode is checked against.
+struct Stated {
+    file: &'static str,
+    device: &'static str,
+    /// The family bedscan files it under (its `device` option).
+    family: &'static str,
+    /// Frames (JSON entries), distinct scan telegrams.
+    frames: usize,
+    scans: usize,
+    version: u16,
+    serial: u32,
+    telegram_counters: (u16, u16),
+    scan_counters: (u16, u16),
+    /// Scan frequency (1/100 Hz) and measurement frequency (100 Hz units), as on the wire.
+    scan_frequency: u32,
+    measurement_frequency: u32,
+    /// DIST1: start angle and step (1/10000 deg), beams.
+    start: i32,
+    step: u16,
+    beams: usize,
+    /// Zero ranges over the whole recording, and the largest range (mm); the smallest
+    /// non-zero range where the source states it.
+    zeros: usize,
+    dist_max: u16,
+    dist_min: Option<u16>,
+    /// RSSI1: width in bits and value range, if sent.
+    rssi: Option<(u8, u16, u16)>,
+    /// Layer-angle values in the order they repeat (1/100 deg); `[0]` for one plane.
+    layers: &'static [i16],
+}
+
+const STATED: [Stated; 4] = [
+    Stated {
+        file: "20210302_lms111.pcapng.json",
+        device: "LMS111",
+        family: "LMS1xx",
+        frames: 277,
+        scans: 172,
+        version: 1,
+        serial: 18090362,
+        telegram_counters: (63336, 63507),
+        scan_counters: (4, 175),
+        scan_frequency: 5000,
+        measurement_frequency: 360,
+        start: -450000,
+        step: 5000,
+        beams: 541,
+        zeros: 0,
+        dist_max: 1841,
+        dist_min: Some(62),
+        rssi: None,
+        layers: &[0],
+    },
+    Stated {
+        file: "20210301_lms511.pcapng.json",
+        device: "LMS511",
+        family: "LMS5xx",
+        frames: 277,
+        scans: 136,
+        version: 0,
+        serial: 18110550,
+        telegram_counters: (10203, 10338),
+        scan_counters: (10335, 10470),
+        scan_frequency: 2500,
+        measurement_frequency: 540,
+        start: -50000,
+        step: 1667,
+        beams: 1141,
+        zeros: 34,
+        dist_max: 2921,
+        dist_min: None,
+        rssi: Some((8, 0, 254)),
+        layers: &[0],
+    },
+    Stated {
+        file: "20210125-tim781s-scandata.pcapng.json",
+        device: "TiM781S",
+        family: "TiM",
+        frames: 277,
+        scans: 140,
+        version: 1,
+        serial: 18480390,
+        telegram_counters: (39216, 39355),
+        scan_counters: (39236, 39375),
+        scan_frequency: 1500,
+        measurement_frequency: 162,
+        start: -450000,
+        step: 3333,
+        beams: 811,
+        zeros: 0,
+        dist_max: 2983,
+        dist_min: Some(277),
+        rssi: Some((16, 7501, 34807)),
+        layers: &[0],
+    },
+    Stated {
+        file: "20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json",
+        device: "MRS1104",
+        family: "MRS1000",
+        frames: 172,
+        scans: 96,
+        version: 1,
+        serial: 17100001,
+        telegram_counters: (21835, 21930),
+        scan_counters: (21835, 21930),
+        scan_frequency: 5000,
+        measurement_frequency: 180,
+        start: -475000,
+        step: 2500,
+        beams: 1101,
+        zeros: 1722,
+        dist_max: 6148,
+        dist_min: Some(95),
+        rssi: None,
+        layers: &[250, -500, 0, -250],
+    },
+];
+
+/// Every bundled recording, decoded with no option (as an unseen capture would be): first
+/// the hand reading is held to what the recording's source states (counts, counters,
+/// frequencies, DIST1 geometry, range and RSSI bounds, layer order), then the decode to the
+/// hand reading beam by beam (every point's position, range, beam angle and remission; the
+/// first and last beam of every telegram), and its summary to the same stated values.
+/// Prints one line per device: the figures of docs/sick-data.md "Per-device figures".
+#[test]
+fn every_recording_matches_its_source_beam_by_beam() {
+    println!("device | frames | scans | beams/scan | first..last beam deg | step deg | layers | scan Hz | shot kHz | channels | points | no echo");
+    for st in &STATED {
+        let name = st.file;
+        let raws = independent_reading(name);
+        // The hand reading against the source's statements.
+        assert_eq!(frames(name).len(), st.frames, "{name}: frames");
+        assert_eq!(raws.len(), st.scans, "{name}: distinct scan telegrams");
+        for (k, r) in raws.iter().enumerate() {
+            assert_eq!(
+                (r.version, r.serial, r.encoders),
+                (st.version, st.serial, 0)
+            );
+            assert_eq!(r.telegram_counter, st.telegram_counters.0 + k as u16);
+            assert_eq!(r.scan_counter, st.scan_counters.0 + k as u16);
+            assert_eq!(
+                (r.scan_frequency, r.measurement_frequency),
+                (st.scan_frequency, st.measurement_frequency),
+                "{name}"
+            );
+            assert_eq!(
+                r.layer,
+                st.layers[k % st.layers.len()],
+                "{name} telegram {k}"
+            );
+            let d = &r.channels_16[0];
+            assert_eq!(
+                (d.start, d.step, d.data.len()),
+                (st.start, st.step, st.beams)
+            );
+            match (st.rssi, r.channel("RSSI1")) {
+                (Some((bits, lo, hi)), Some((c, width))) => {
+                    assert_eq!(width, bits, "{name}: RSSI1 width");
+                    assert_eq!((c.start, c.step, c.data.len()), (d.start, d.step, st.beams));
+                    assert!(c.data.iter().all(|v| (lo..=hi).contains(v)));
+                }
+                (None, None) => {}
+                (want, got) => panic!("{name}: RSSI1 {want:?} stated, {:?} read", got.is_some()),
+            }
+        }
+        let last = raws.last().unwrap();
+        assert_eq!(last.telegram_counter, st.telegram_counters.1);
+        assert_eq!(last.scan_counter, st.scan_counters.1);
+        let all = || raws.iter().flat_map(|r| r.dist.iter().copied());
+        assert_eq!(all().filter(|&v| v == 0).count(), st.zeros, "{name}");
+        assert_eq!(all().max(), Some(st.dist_max), "{name}");
+        if let Some(lo) = st.dist_min {
+            assert_eq!(all().filter(|&v| v > 0).min(), Some(lo), "{name}");
+        }
+        if let Some((_, lo, hi)) = st.rssi {
+            let rssi = || {
+                raws.iter()
+                    .flat_map(|r| r.channel("RSSI1").unwrap().0.data.iter().copied())
+            };
+            assert_eq!((rssi().min(), rssi().max()), (Some(lo), Some(hi)), "{name}");
+        }
+
+        // The decode, with no option, against the hand reading.
+        let out = decode(name, json!({}));
+        let multi = st.layers.len() > 1;
+        check_points(name, &out, &raws, multi);
+        let c = out.cloud.as_ref().unwrap();
+        let (si, bi) = (
+            c.scan_index.as_ref().unwrap(),
+            c.beam_index.as_ref().unwrap(),
+        );
+        // Every telegram's first and last beam, where they made a point.
+        let (first_deg, last_deg) = (
+            st.start as f64 / 1e4,
+            (st.start as f64 + (st.beams - 1) as f64 * st.step as f64) / 1e4,
+        );
+        let mut ends = 0;
+        for j in 0..c.len() {
+            let i = bi[j] as usize;
+            if i == 0 || i == st.beams - 1 {
+                let want = if i == 0 { first_deg } else { last_deg };
+                let got = (c.z[j] as f64).atan2(c.y[j] as f64).to_degrees();
+                let got = if got < want - 180.0 { got + 360.0 } else { got };
+                assert!(
+                    (got - want).abs() < 1e-3,
+                    "{name}: beam {i}: {got} vs {want}"
+                );
+                let r = raws[si[j] as usize].dist[i] as f64 / 1e3;
+                let norm = (c.x[j] as f64).hypot(c.y[j] as f64).hypot(c.z[j] as f64);
+                assert!(
+                    (norm - r).abs() < 2e-6,
+                    "{name}: beam {i}: |p| {norm} vs {r}"
+                );
+                ends += 1;
+            }
+        }
+        let s = &out.summary;
+        assert_eq!(s["scans"], st.scans, "{name}");
+        assert_eq!(s["beams_per_scan"], json!([st.beams as f64]), "{name}");
+        for (field, want) in [
+            ("start_angle_deg", first_deg),
+            ("angle_step_deg", st.step as f64 / 1e4),
+        ] {
+            let got = s[field].as_array().unwrap();
+            assert!(
+                got.len() == 1 && (got[0].as_f64().unwrap() - want).abs() < 1e-9,
+                "{name}: {field} {got:?} vs {want}"
+            );
+        }
+        assert_eq!(
+            s["scan_frequency_hz"],
+            json!([st.scan_frequency as f64 / 100.0]),
+            "{name}"
+        );
+        let headline = s["headline"].as_str().unwrap();
+        let geometry = format!(
+            "{} scans x {} beams from {first_deg} deg by {} deg, {} Hz",
+            st.scans,
+            st.beams,
+            st.step as f64 / 1e4,
+            st.scan_frequency as f64 / 100.0
+        );
+        assert!(headline.contains(&geometry), "{name}: {headline}");
+        assert_eq!(s["device"]["serial_number"], st.serial, "{name}");
+        assert_eq!(s["multi_layer"], multi, "{name}");
+        assert_eq!(s["drops"]["no_echo"], st.zeros, "{name}");
+        assert_eq!(s["beams"], (st.scans * st.beams) as u64, "{name}");
+        if multi {
+            assert_eq!(s["layers"].as_array().unwrap().len(), st.layers.len());
+        } else {
+            assert!(c.layer.is_none(), "{name}: one plane, no layer column");
+        }
+        // The same capture with its family given as the option decodes to the same cloud.
+        let named = decode(name, json!({ "device": st.family.to_lowercase() }));
+        assert_eq!(named.summary["device"]["family"], st.family);
+        let n = named.cloud.as_ref().unwrap();
+        assert!(n.x == c.x && n.y == c.y && n.z == c.z && n.intensity == c.intensity);
+        let channels: Vec<String> = raws[0]
+            .channels_16
+            .iter()
+            .map(|c| format!("{} 16-bit", c.name))
+            .chain(
+                raws[0]
+                    .channels_8
+                    .iter()
+                    .map(|c| format!("{} 8-bit", c.name)),
+            )
+            .collect();
+        println!(
+            "{} | {} | {} | {} | {first_deg}..{last_deg} | {} | {} | {} | {} | {} | {} | {} (first/last-beam points checked: {ends})",
+            st.device,
+            st.frames,
+            st.scans,
+            st.beams,
+            st.step as f64 / 1e4,
+            st.layers.len(),
+            st.scan_frequency as f64 / 100.0,
+            st.measurement_frequency as f64 / 10.0,
+            channels.join(", "),
+            c.len(),
+            st.zeros,
+        );
+    }
+}
+
+/// sick_scan_xd's raw `test.pcapng` (TiM781, Ethernet/IPv4/TCP, data/sick/SOURCES.md):
+/// the pcapng path, TCP reassembly included, against the test's own reading of the packets,
+/// beam by beam; the TiM's 2 mm blinded-beam codes dropped and counted.
+#[test]
+fn raw_pcapng_decodes_beam_by_beam() {
+    let name = "sick_scan_xd_test.pcapng";
+    let raws = independent_reading(name);
+    assert_eq!(raws.len(), 16, "SOURCES.md: 16 scans");
+    for r in &raws {
+        let d = &r.channels_16[0];
+        assert_eq!((d.start, d.step, d.data.len()), (-450000, 3333, 811));
+        assert_eq!((r.serial, r.scan_frequency), (18480390, 1500));
+        assert!(r.channel("RSSI1").is_some_and(|(_, bits)| bits == 16));
+    }
+    let below: usize = raws
+        .iter()
+        .map(|r| r.dist.iter().filter(|&&v| v > 0 && v < 50).count())
+        .sum();
+    assert_eq!(below, 178);
+    let out = decode(name, json!({}));
+    check_points(name, &out, &raws, false);
+    let s = &out.summary;
+    assert_eq!(s["container"], "pcapng");
+    assert_eq!(s["points"], 12798);
+    assert_eq!(s["drops"]["below_min_range"], below);
+    assert_eq!(s["drops"]["no_echo"], 0);
+}
+
+/// sick_scan_xd's RMS1xxx radar start-up (CoLa-A, `sRA DItype F RMS2731C-636111`, then
+/// `LMDradardata`): refused, naming the device.
+#[test]
+fn an_rms_radar_recording_is_refused_by_name() {
+    let name = "20221018_rms_1xxx_ascii_rms2_objects.pcapng.json";
+    let stage = DecodeSick::new(
+        serde_json::from_value(json!({ "file": recording(name) })).unwrap(),
+        &BuildContext::default(),
+    )
+    .unwrap();
+    let e = stage
+        .run(&Input::default(), &RunContext::default())
+        .map(|_| ())
+        .expect_err("an RMS recording must not decode")
+        .to_string();
+    assert!(
+        e.contains("\"RMS2731C-636111\"") && e.contains("RMS radar is not supported"),
+        "{e}"
+    );
 }
