@@ -171,3 +171,25 @@ fn lms511_recording_matches_sources_md() {
     );
     assert_round_trip(&cap, &stream);
 }
+
+#[test]
+fn tim781s_and_mrs1104_recordings_round_trip() {
+    // SOURCES.md 3 and 4: every scan telegram re-encodes to its bytes in the recording
+    // (16-bit RSSI1 of the TiM, the MRS1104's layer-angle field), in both dialects.
+    for (name, scans, frames) in [
+        ("20210125-tim781s-scandata.pcapng.json", 140, 277),
+        (
+            "20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json",
+            96,
+            172,
+        ),
+    ] {
+        let (cap, stream) = load(name);
+        assert_eq!(
+            (cap.stats.scans, cap.stats.frames, cap.stats.dropped),
+            (scans, frames, 0),
+            "{name}"
+        );
+        assert_round_trip(&cap, &stream);
+    }
+}
