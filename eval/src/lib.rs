@@ -81,6 +81,9 @@ fn shipped_plugin_package(name: &str) -> Option<&'static str> {
 /// The `--set`s that make a truck pipeline use `segmenter`, with the plugin file it resolved
 /// to. A plugin is looked up by the `plugin` stage's file-name convention in `dirs`; a plugin
 /// that is not found is an error saying how to build it.
+///
+/// `NAME:SCRIPT` also gives the plugin its `script` option (the `python` plugin's file of the
+/// segment function, e.g. `python:my_segmenter.py`), resolved against the working directory.
 fn segmenter_sets(
     segmenter: &str,
     dirs: &[PathBuf],
@@ -88,12 +91,25 @@ fn segmenter_sets(
     if segmenter == BUILTIN_SEGMENTER {
         return Ok((vec![], None));
     }
+    let (name, script) = match segmenter.split_once(':') {
+        Some((name, script)) => {
+            let file = std::fs::canonicalize(script).map_err(|e| {
+                setup(format!(
+                    "segmenter `{segmenter}`: script {script}: {e} (give NAME:SCRIPT with a path from the working directory)"
+                ))
+            })?;
+            (name, Some(file))
+        }
+        None => (segmenter, None),
+    };
     use bedscan_pipeline::plugin_host;
-    let path = plugin_host::resolve_name(segmenter, dirs).map_err(|e| {
-        let build = match shipped_plugin_package(segmenter) {
+    let path = plugin_host::resolve_name(name, dirs).map_err(|e| {
+        let build = match shipped_plugin_package(name) {
             Some(package) => format!(
                 "; it ships with bedscan: build it with `cargo build --release -p {package}` (or `cargo build --release --workspace`), which puts it next to target/release/bedscan"
             ),
+            // Its own workspace: it links libpython (docs/python.md).
+            None if name == "python" => "; it ships with bedscan: build it with `cargo build --release --manifest-path plugins/python/Cargo.toml --target-dir target` (docs/python.md)".into(),
             None => String::new(),
         };
         setup(format!("segmenter `{segmenter}`: {e}{build}"))
@@ -101,13 +117,14 @@ fn segmenter_sets(
     // Loading it here turns a stale or broken plugin into one clear error up front instead
     // of one failure per scene.
     plugin_host::load(&path).map_err(|e| setup(format!("segmenter `{segmenter}`: {e}")))?;
-    Ok((
-        vec![
-            "segment.type=plugin".into(),
-            format!("segment.path={}", path.display()),
-        ],
-        Some(path),
-    ))
+    let mut sets = vec![
+        "segment.type=plugin".into(),
+        format!("segment.path={}", path.display()),
+    ];
+    if let Some(script) = script {
+        sets.push(format!("segment.script={}", script.display()));
+    }
+    Ok((sets, Some(path)))
 }
 
 /// One scene's outcome.
@@ -944,6 +961,22 @@ fn segmenter_table(e: &SegmenterEvaluation) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_segmenter_s_missing_script_is_named_before_the_plugin_is_looked_up() {
+        let e = segmenter_sets("python:no/such/seg.py", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("segmenter `python:no/such/seg.py`: script no/such/seg.py"),
+            "{e}"
+        );
+        let e = segmenter_sets("python", &[]).unwrap_err().to_string();
+        assert!(
+            e.contains("--manifest-path plugins/python/Cargo.toml"),
+            "{e}"
+        );
+    }
 
     fn options(pipelines_dir: PathBuf) -> EvalOptions {
         EvalOptions {

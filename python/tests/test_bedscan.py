@@ -275,6 +275,25 @@ def test_evaluate_measures_a_scene_against_the_truth(monkeypatch):
         bedscan.evaluate(count=1, trucks=["light"], scene_sets=["no_such_key=1"])
 
 
+def test_evaluate_compares_a_python_segmenter_with_the_builtin(monkeypatch):
+    """`segmenters=["builtin", "python:SCRIPT"]` (the command's `--segmenter
+    builtin,python:SCRIPT`): both measure the same simulated scene against its truth."""
+    plugin_dir = Path(os.environ.get("BEDSCAN_PLUGIN_PATH", BEDSCAN.parent))
+    if not (plugin_dir / "libbedscan_python.so").is_file() and not os.environ.get("CI"):
+        pytest.skip(f"the python plugin is not built in {plugin_dir} (docs/python.md)")
+    monkeypatch.setenv("BEDSCAN_PLUGIN_PATH", str(plugin_dir))
+    monkeypatch.chdir(REPO)
+    example = "plugins/python/examples/height_bands.py"
+    evaluation = bedscan.evaluate(count=1, trucks=["light"], calibration="truth",
+                                  segmenters=["builtin", f"python:{example}"])
+    names = [s["segmenter"] for s in evaluation["segmenters"]]
+    assert names == ["builtin", f"python:{example}"]
+    for seg in evaluation["segmenters"]:
+        assert seg["summary"]["scenes"] == 1 and seg["summary"]["failed"] == 0, seg
+    with pytest.raises(bedscan.EvaluateError, match="script nowhere.py"):
+        bedscan.evaluate(count=1, segmenters=["python:nowhere.py"])
+
+
 def test_warnings_are_python_warnings(bay, tmp_path):
     """A plan warning (a stage whose output nobody uses) reaches Python as a BedscanWarning
     and lands in the report's `warnings`."""

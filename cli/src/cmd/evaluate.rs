@@ -49,7 +49,8 @@ pub struct Args {
     /// Segmenters to compare on the same recordings: `builtin` (the truck pipeline's
     /// segment_bed) and/or plugin names (`bands`), each found like the plugin stage's `name:`
     /// (BEDSCAN_PLUGIN_PATH, then next to this executable: build a shipped plugin first, e.g.
-    /// `cargo build --release -p bedscan-plugin-bands`).
+    /// `cargo build --release -p bedscan-plugin-bands`). `NAME:SCRIPT` gives a plugin its
+    /// script: `python:my_segmenter.py` runs that file's `segment` function (docs/python.md).
     #[arg(long, value_delimiter = ',', default_value = "builtin")]
     pub segmenter: Vec<String>,
     /// Override for the truck pipelines (or, with --calibration-accuracy, the calibration
