@@ -5,12 +5,15 @@ description: >
   estimated here), drop outliers, find the planes, and write the calibration file that every
   truck pipeline's transform stage reads (world_from_rotation, range_offset_m, diagnostics).
 params:
+  angle_source: auto       # how the platform angle is known: encoder_log | encoder_block | rate
+                           # (auto: the first given of encoder, ticks_per_rev, rate_deg_s;
+                           # docs/angle-source.md has an example of each)
+  encoder: ""              # encoder_log: encoder log CSV (time_us,alpha_deg)
+  ticks_per_rev: null      # encoder_block: ticks per platform revolution (of your bay's encoder)
+  zero_ticks: null         # encoder_block: tick count at alpha = 0 (of your bay's mount)
+  rate_deg_s: null         # rate: constant platform rate, deg/s (0 for a standing scanner)
   capture: data/calibration.cola   # the calibration sweep (capture file)
-  encoder: ""                      # encoder log CSV; empty when alpha comes from the telegrams
   calibration: out/calibration.yaml
-  ticks_per_rev: null      # telegram encoder block: ticks per platform revolution
-  zero_ticks: 0            # telegram encoder block: ticks at alpha = 0
-  rate_deg_s: null         # constant platform rate, when there is no encoder
   time_offset_s: 0.0       # stamp -> beam 0 offset
   r_m: 0.0168              # optical centre to rotation axis (paper: 16.8 mm)
   min_plane_points: 500    # fewest points a board must have (depends on its distance and the sweep)
@@ -21,6 +24,7 @@ stages:
   deskew:
     type: deskew
     inputs: [decode]
+    angle_source: ${angle_source}
     encoder_log: ${encoder}
     ticks_per_rev: ${ticks_per_rev}
     zero_ticks: ${zero_ticks}

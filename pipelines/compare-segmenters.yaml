@@ -9,14 +9,18 @@ description: >
   The defaults describe the paper's lab foam bed model (pipelines/scenes/paper-lab-foam-bed.yaml);
   give the capture, the encoder log and the calibration of your sweep.
 params:
+  angle_source: auto       # how the platform angle is known: encoder_log | encoder_block | rate
+                           # (auto: the first given of encoder, ticks_per_rev, rate_deg_s;
+                           # docs/angle-source.md has an example of each)
+  encoder: ""              # encoder_log: encoder log CSV (time_us,alpha_deg)
+  ticks_per_rev: null      # encoder_block: ticks per platform revolution (of your bay's encoder)
+  zero_ticks: null         # encoder_block: tick count at alpha = 0 (of your bay's mount)
+  rate_deg_s: null         # rate: constant platform rate, deg/s (0 for a standing scanner)
   capture: data/capture.cola
-  encoder: ""                 # encoder log CSV; empty: telegram encoder block
-  ticks_per_rev: null         # telegram encoder block, when there is no encoder log
-  zero_ticks: 0
   r_m: 0.0168
   time_offset_s: 0.0
   range_offset_m: null        # metres; null: from `calibration`
-  calibration: ""             # calibration file (world_from_rotation, range offset, sensor)
+  calibration: out/calibration.yaml  # written by pipelines/calibrate.yaml (or give world_from_rotation and calibration "")
   world_from_rotation: null   # or the matrix inline (4 rows)
   sensor_position: null       # W position of the rotation centre; null: from `calibration`
   plugin: bands
@@ -37,9 +41,11 @@ stages:
   deskew:
     type: deskew
     inputs: [decode]
+    angle_source: ${angle_source}
     encoder_log: ${encoder}
     ticks_per_rev: ${ticks_per_rev}
     zero_ticks: ${zero_ticks}
+    rate_deg_s: ${rate_deg_s}
     r_m: ${r_m}
     time_offset_s: ${time_offset_s}
     range_offset_m: ${range_offset_m}

@@ -7,14 +7,17 @@ description: >
   extends this file (pipelines/trucks/*.yaml) with its size ranges, cab direction and repark
   threshold. Defaults fit the bundled loading-bay scenes (pipelines/scenes/bay-*.yaml).
 params:
+  angle_source: auto       # how the platform angle is known: encoder_log | encoder_block | rate
+                           # (auto: the first given of encoder, ticks_per_rev, rate_deg_s;
+                           # docs/angle-source.md has an example of each)
+  encoder: ""              # encoder_log: encoder log CSV (time_us,alpha_deg)
+  ticks_per_rev: null      # encoder_block: ticks per platform revolution (of your bay's encoder)
+  zero_ticks: null         # encoder_block: tick count at alpha = 0 (of your bay's mount)
+  rate_deg_s: null         # rate: constant platform rate, deg/s (0 for a standing scanner)
   capture: data/truck.cola         # the truck sweep (capture file)
-  encoder: ""                      # encoder log CSV; empty when alpha comes from the telegrams
   calibration: out/calibration.yaml  # written by pipelines/calibrate.yaml for this bay
   region_min: [-1.0, -0.5, -0.5]   # parking region of the bay in W, metres (min corner)
   region_max: [5.5, 15.5, 4.5]     # parking region of the bay in W, metres (max corner)
-  ticks_per_rev: 144000            # telegram encoder block: ticks per platform revolution
-  zero_ticks: 4294990000           # telegram encoder block: ticks at alpha = 0
-  rate_deg_s: null                 # constant platform rate, when there is no encoder
   time_offset_s: 0.0               # stamp -> beam 0 offset
   r_m: 0.0168                      # optical centre to rotation axis (paper: 16.8 mm)
   cab_toward: "-y"                 # which way trucks face in this bay (or detect)
@@ -25,6 +28,7 @@ stages:
   deskew:
     type: deskew
     inputs: [decode]
+    angle_source: ${angle_source}
     encoder_log: ${encoder}
     ticks_per_rev: ${ticks_per_rev}
     zero_ticks: ${zero_ticks}

@@ -7,12 +7,83 @@
 //! - 0: success
 //! - 1: the run failed (a stage failed, an output could not be written)
 //! - 2: bad command line, or an invalid pipeline file (`validate` errors)
+//! - on SIGINT, SIGTERM or SIGHUP the temporary files of outputs not yet committed are
+//!   removed and the program dies of the signal (status 128 + N in a shell);
+//! - a closed stdout (`bedscan stages | head -1`) ends the program quietly with 0, like `ls`.
+//!
+//! Commands print with `outln!` / `out!` (not `println!`), which end the program that way.
 
+use std::io::Write;
 use std::process::ExitCode;
 
 use clap::Parser;
 
+/// `println!` for commands: a closed stdout ends the program quietly ([`stdout_failed`]).
+macro_rules! outln {
+    ($($arg:tt)*) => { $crate::write_stdout(format_args!("{}\n", format_args!($($arg)*))) };
+}
+
+/// `print!` for commands (see [`outln!`]).
+macro_rules! out {
+    ($($arg:tt)*) => { $crate::write_stdout(format_args!($($arg)*)) };
+}
+
 mod pipeline_args;
+
+/// Writes to stdout; on failure ends the program ([`stdout_failed`]).
+pub fn write_stdout(args: std::fmt::Arguments) {
+    let mut stdout = std::io::stdout().lock();
+    if let Err(e) = stdout.write_fmt(args) {
+        stdout_failed(&e);
+    }
+}
+
+/// Stdout cannot be written: nobody reads it any more (a closed pipe: exit 0 quietly, as `ls
+/// | head` does) or it failed (exit 1 with the reason). Outputs not yet committed are
+/// removed first: the run did not finish.
+fn stdout_failed(e: &std::io::Error) -> ! {
+    bedscan_pipeline::atomic::remove_own_temp_files();
+    if e.kind() == std::io::ErrorKind::BrokenPipe {
+        std::process::exit(0);
+    }
+    eprintln!("error: cannot write to stdout: {e}");
+    std::process::exit(1);
+}
+
+/// A `println!` anywhere (a library, a command not yet using `outln!`) panics on a closed
+/// stdout; that panic ends the program like [`stdout_failed`] instead of exit 101.
+fn quiet_on_closed_stdout() {
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let message = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if message.starts_with("failed printing to stdout") && message.contains("Broken pipe") {
+            bedscan_pipeline::atomic::remove_own_temp_files();
+            std::process::exit(0);
+        }
+        default_hook(info)
+    }));
+}
+
+/// On SIGINT, SIGTERM or SIGHUP: remove the temporary files of the outputs not yet committed,
+/// then die of the signal as if it were not handled.
+fn clean_up_on_signals() {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else {
+        return; // no handler: the signal ends the program; a later run removes its files
+    };
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            bedscan_pipeline::atomic::remove_own_temp_files();
+            let _ = signal_hook::low_level::emulate_default_handler(signal);
+            std::process::exit(128 + signal);
+        }
+    });
+}
 
 /// A failed command: the message for stderr and the exit code.
 #[derive(Debug)]
@@ -112,6 +183,8 @@ fn main() -> ExitCode {
             });
         }
     }
+    clean_up_on_signals();
+    quiet_on_closed_stdout();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(

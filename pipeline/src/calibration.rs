@@ -102,8 +102,10 @@ impl Calibration {
     /// Reads a calibration file (YAML or JSON), checks that both matrices are rigid motions
     /// and inverse to each other.
     pub fn load(path: &Path) -> Result<Self, StageError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| StageError::file(path, format!("cannot read calibration: {e}")))?;
+        let bytes =
+            crate::input::read_limited(path, "calibration file", crate::yaml::MAX_DOCUMENT_BYTES)?;
+        let text = String::from_utf8(bytes)
+            .map_err(|_| StageError::file(path, "not a calibration file: not UTF-8 text"))?;
         let cal: Calibration = serde_yaml_ng::from_str(&text)
             .map_err(|e| StageError::file(path, format!("not a calibration file: {e}")))?;
         cal.check().map_err(|m| StageError::file(path, m))?;
@@ -152,6 +154,22 @@ impl Calibration {
     /// Writes the calibration as YAML, atomically. A calibration that fails
     /// [`Calibration::check`] is refused, so no file is written that `load` would reject.
     pub fn save(&self, path: &Path) -> Result<(), StageError> {
+        write_bytes_atomic(path, self.to_yaml(path)?.as_bytes())
+    }
+
+    /// Stages the calibration file into a run's outputs (committed with the run's other
+    /// files); refused like [`Calibration::save`] when it fails [`Calibration::check`].
+    pub fn stage(
+        &self,
+        path: &Path,
+        outputs: &crate::atomic::StagedOutputs,
+    ) -> Result<(), StageError> {
+        outputs.write_bytes(path, self.to_yaml(path)?.as_bytes())
+    }
+
+    /// The file's text: a comment line, then the YAML; an error for a calibration that
+    /// fails [`Calibration::check`], so no file is written that `load` would reject.
+    fn to_yaml(&self, path: &Path) -> Result<String, StageError> {
         self.check().map_err(|m| {
             StageError::file(
                 path,
@@ -159,9 +177,9 @@ impl Calibration {
             )
         })?;
         let text = serde_yaml_ng::to_string(self).map_err(|e| StageError::file(path, e))?;
-        let text =
-            format!("# bedscan calibration: p_W = world_from_rotation * p_R, metres\n{text}");
-        write_bytes_atomic(path, text.as_bytes())
+        Ok(format!(
+            "# bedscan calibration: p_W = world_from_rotation * p_R, metres\n{text}"
+        ))
     }
 }
 

@@ -120,6 +120,9 @@ pub struct StageSpec {
     pub dump: Option<(PathBuf, Mark)>,
     /// The stage's own options (a map without `type`, `inputs`, `dump`).
     pub options: Node,
+    /// Options whose value is exactly `${param}`: (option, param), so that an error about
+    /// an option can say which pipeline param the user sets.
+    pub option_params: Vec<(String, String)>,
 }
 
 impl StageSpec {
@@ -129,6 +132,23 @@ impl StageSpec {
             .as_map()
             .and_then(|m| m.iter().rev().find(|(k, _)| k.as_str() == Some(name)))
             .map_or_else(|| self.mark.clone(), |(k, _)| k.mark.clone())
+    }
+
+    /// For an error about `option` (and the other options the message names in backticks):
+    /// the pipeline params that set them, as `--set NAME=...` ("option `encoder_log` is the
+    /// param `encoder`: --set encoder=..."). `None` when no named option comes from a param.
+    pub fn param_help(&self, option: &str, message: &str) -> Option<String> {
+        let named = |o: &str| o == option || message.contains(&format!("`{o}`"));
+        let sets: Vec<String> = self
+            .option_params
+            .iter()
+            .filter(|(o, _)| named(o))
+            .map(|(o, p)| match o == p {
+                true => format!("--set {p}=..."),
+                false => format!("--set {p}=... (option `{o}`)"),
+            })
+            .collect();
+        (!sets.is_empty()).then(|| format!("set them as pipeline params: {}", sets.join(", ")))
     }
 }
 
@@ -729,6 +749,7 @@ fn stage_spec(
     let mut inputs = vec![];
     let mut dump = None;
     let mut options = vec![];
+    let mut option_params = vec![];
     for (k, v) in items {
         let key = k.scalar_text().unwrap_or_default();
         match key.as_str() {
@@ -769,10 +790,15 @@ fn stage_spec(
                 },
                 Err(e) => errors.push(e.stage(id)),
             },
-            _ => match subst.node(v) {
-                Ok(n) => options.push((k.clone(), n)),
-                Err(e) => errors.push(e.stage(id)),
-            },
+            _ => {
+                if let Some(param) = v.as_str().and_then(whole_reference) {
+                    option_params.push((key.clone(), param.to_string()));
+                }
+                match subst.node(v) {
+                    Ok(n) => options.push((k.clone(), n)),
+                    Err(e) => errors.push(e.stage(id)),
+                }
+            }
         }
     }
     let Some((type_name, type_mark)) = type_name else {
@@ -794,5 +820,6 @@ fn stage_spec(
         inputs,
         dump,
         options: Node::new(Value::Map(options), node.mark.clone()),
+        option_params,
     })
 }

@@ -1,8 +1,12 @@
 //! The executor: runs a [`Plan`] on a rayon pool. Every stage whose inputs are ready is
 //! spawned at once, so independent branches overlap; a stage feeding several branches runs
-//! once and its `Arc`ed output is shared. LAS dumps are written by their own tasks (off the
-//! critical path) into temporary files that are renamed into place only when the whole run
-//! succeeded: a failed run leaves no output file.
+//! once and its `Arc`ed output is shared.
+//!
+//! A run's files (LAS dumps, files stages write through [`RunContext::outputs`], report.json)
+//! are checked before any stage starts ([`Plan::output_targets`]), written to temporary files
+//! while it runs (dumps by their own tasks, off the critical path), and renamed into place
+//! together when the whole run succeeded, or not at all ([`crate::atomic`]). A relative
+//! `dump:` path is inside the run's output directory.
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -13,7 +17,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::atomic::StagedFile;
+use crate::atomic::StagedOutputs;
 use crate::data::{Input, Output, PortType};
 use crate::error::StageError;
 use crate::plan::Plan;
@@ -90,7 +94,11 @@ pub enum RunError {
     /// A stage panicked; `error` holds the panic message.
     #[error("stage `{}` ({}, {}) panicked: {} (a bug in the stage: please report it)", .0.id, .0.type_name, .0.mark, .0.error)]
     Panic(Box<StageFailure>),
-    #[error("writing outputs failed: {0}")]
+    /// An output of the run cannot be written (checked before any stage runs).
+    #[error("the run did not start: {0}")]
+    OutputCheck(StageError),
+    /// Writing or committing the outputs failed; none of them was kept.
+    #[error("writing outputs failed (no output of this run was kept): {0}")]
     Output(StageError),
     #[error("cannot start {0} worker threads")]
     Pool(String),
@@ -133,7 +141,7 @@ struct State {
     outputs: Vec<Option<Arc<Output>>>,
     waiting_on: Vec<usize>,
     records: Vec<Option<StageRecord>>,
-    dumps: Vec<(usize, StagedFile, DumpRecord)>,
+    dumps: Vec<(usize, DumpRecord)>,
     failure: Option<RunError>,
 }
 
@@ -141,6 +149,9 @@ struct Shared<'p> {
     plan: &'p Plan,
     t0: Instant,
     bars: Option<indicatif::MultiProgress>,
+    /// Every file of the run, committed together at its end.
+    outputs: StagedOutputs,
+    out_dir: Option<&'p Path>,
     state: Mutex<State>,
 }
 
@@ -177,6 +188,50 @@ impl Plan {
         }
     }
 
+    /// Every file a run of this plan writes, with what it is: report.json (with an output
+    /// directory), the dumps, and the files stages declare ([`crate::Stage::output_files`]).
+    pub fn output_targets(&self, out_dir: Option<&Path>) -> Vec<(PathBuf, String)> {
+        let mut targets = vec![];
+        if let Some(dir) = out_dir {
+            targets.push((dir.join("report.json"), "the run's report".to_string()));
+        }
+        for (i, planned) in self.stages.iter().enumerate() {
+            if let Some(path) = self.dump_path(i, out_dir) {
+                targets.push((path, format!("the dump of stage `{}`", planned.spec.id)));
+            }
+            for (path, what) in planned.stage.output_files() {
+                targets.push((path, format!("{what} of stage `{}`", planned.spec.id)));
+            }
+        }
+        targets
+    }
+
+    /// Where stage `i`'s dump goes: its `dump:` path, inside `out_dir` when relative.
+    pub fn dump_path(&self, i: usize, out_dir: Option<&Path>) -> Option<PathBuf> {
+        let (path, _) = self.stages[i].spec.dump.as_ref()?;
+        Some(match out_dir {
+            Some(dir) if path.is_relative() => dir.join(path),
+            _ => path.clone(),
+        })
+    }
+
+    /// Checks every output location of a run before it starts: no two outputs share a path,
+    /// and each can be written ([`crate::atomic::check_output_path`]).
+    pub fn check_outputs(&self, out_dir: Option<&Path>) -> Result<(), StageError> {
+        let targets = self.output_targets(out_dir);
+        let mut seen: std::collections::HashMap<&Path, &str> = Default::default();
+        for (path, what) in &targets {
+            if let Some(first) = seen.insert(path.as_path(), what) {
+                return Err(StageError::file(
+                    path,
+                    format!("is written twice in one run ({first} and {what}): give each output its own path"),
+                ));
+            }
+            crate::atomic::check_output_path(path, what)?;
+        }
+        Ok(())
+    }
+
     /// [`Plan::run`] in the current pool, with `report_extra` as more top-level keys of
     /// report.json (a streaming run's `streaming` record).
     pub(crate) fn run_in_pool(
@@ -184,12 +239,16 @@ impl Plan {
         options: &RunOptions,
         report_extra: &serde_json::Map<String, serde_json::Value>,
     ) -> Result<RunResult, RunError> {
+        let out_dir = options.out_dir.as_deref();
+        self.check_outputs(out_dir).map_err(RunError::OutputCheck)?;
         let n = self.stages.len();
         let show_bars = options.progress && std::io::stderr().is_terminal();
         let shared = Shared {
             plan: self,
             t0: Instant::now(),
             bars: show_bars.then(indicatif::MultiProgress::new),
+            outputs: StagedOutputs::transaction(),
+            out_dir,
             state: Mutex::new(State {
                 outputs: vec![None; n],
                 waiting_on: self.stages.iter().map(|s| s.upstream.len()).collect(),
@@ -212,17 +271,18 @@ impl Plan {
             }
         });
         let wall_s = shared.now();
+        let files = shared.outputs;
         let state = shared.state.into_inner().unwrap_or_else(|p| p.into_inner());
         if let Some(failure) = state.failure {
-            return Err(failure); // dropping `state.dumps` removes the staged files
+            files.discard(); // removes the staged files
+            return Err(failure);
         }
         let mut records: Vec<StageRecord> = state
             .records
             .into_iter()
             .map(|r| r.expect("every stage ran"))
             .collect();
-        for (i, staged, record) in state.dumps {
-            staged.commit().map_err(RunError::Output)?;
+        for (i, record) in state.dumps {
             records[i].dump = Some(record);
         }
         let outputs: BTreeMap<String, Arc<Output>> = self
@@ -258,15 +318,19 @@ impl Plan {
         if let Some(map) = report.as_object_mut() {
             map.extend(report_extra.clone());
         }
-        let report_path = match &options.out_dir {
-            Some(dir) => {
-                let path = dir.join("report.json");
+        let report_path = out_dir.map(|dir| dir.join("report.json"));
+        let committed = match &report_path {
+            Some(path) => {
                 let text = serde_json::to_vec_pretty(&report).expect("JSON values serialize");
-                crate::atomic::write_bytes_atomic(&path, &text).map_err(RunError::Output)?;
-                Some(path)
+                files.write_bytes(path, &text)
             }
-            None => None,
-        };
+            None => Ok(()),
+        }
+        .and_then(|()| files.commit());
+        if let Err(e) = committed {
+            files.discard();
+            return Err(RunError::Output(e));
+        }
         Ok(RunResult {
             outputs,
             records,
@@ -309,6 +373,7 @@ fn spawn_stage<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
         let ctx = RunContext {
             stage_id: spec.id.clone(),
             progress: Progress(bar.clone()),
+            outputs: shared.outputs.clone(),
         };
         let start_s = shared.now();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| planned.stage.run(&input, &ctx)));
@@ -328,10 +393,15 @@ fn spawn_stage<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
                 }
             },
             Ok(Err(error)) => {
-                // An option the stage blames is pointed at where it is written.
-                let mark = match &error {
-                    StageError::Param { param, .. } => spec.option_mark(param),
-                    _ => spec.mark.clone(),
+                // An option the stage blames is pointed at where it is written, with the
+                // pipeline param that sets it.
+                let mark = crate::plan::option_mark(spec, &error);
+                let error = match (crate::plan::stage_error_help(spec, &error), error) {
+                    (Some(help), StageError::Param { param, message }) => StageError::Param {
+                        param,
+                        message: format!("{message}\n  help: {help}"),
+                    },
+                    (_, error) => error,
                 };
                 return shared.fail(RunError::Stage(StageFailure::new(spec, mark, error)));
             }
@@ -366,8 +436,9 @@ fn spawn_stage<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
                 .and_then(|m| serde_json::to_value(&**m).ok()),
             warnings: output.warnings.clone(),
         };
-        if let (Some((path, _)), Some(cloud)) = (&spec.dump, &output.cloud) {
-            let (path, cloud) = (path.clone(), cloud.clone());
+        if let (Some(path), Some(cloud)) = (shared.plan.dump_path(i, shared.out_dir), &output.cloud)
+        {
+            let cloud = cloud.clone();
             scope.spawn(move |_| write_dump(shared, i, &path, &cloud));
         }
         let ready: Vec<usize> = {
@@ -412,16 +483,20 @@ fn write_dump(shared: &Shared<'_>, i: usize, path: &Path, cloud: &crate::cloud::
         return;
     }
     let start_s = shared.now();
-    match crate::las::stage_las(path, cloud) {
-        Ok(staged) => {
+    let staged = crate::las::stage_las(path, cloud).and_then(|staged| {
+        let bytes = staged.len();
+        shared.outputs.add(staged).map(|()| bytes)
+    });
+    match staged {
+        Ok(bytes) => {
             let record = DumpRecord {
                 path: path.to_path_buf(),
                 points: cloud.len(),
-                bytes: staged.len(),
+                bytes,
                 start_s,
                 end_s: shared.now(),
             };
-            shared.lock().dumps.push((i, staged, record));
+            shared.lock().dumps.push((i, record));
         }
         Err(e) => {
             let spec = &shared.plan.stages[i].spec;

@@ -24,8 +24,9 @@
 //! (other extra bytes are ignored). A file from elsewhere has intensity, time, labels and
 //! scan index (from the point source id) and frame [`Frame::Unknown`].
 
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use las::{Builder, Point, Transform, Vector, Vlr};
 use rayon::prelude::*;
@@ -184,7 +185,7 @@ fn las_err(path: &Path) -> impl Fn(las::Error) -> StageError + '_ {
 }
 
 /// Writes `cloud` to a staged (not yet visible) file; `.laz` compresses. The executor commits
-/// it when the run succeeded.
+/// it when the run succeeded. Any I/O failure (a full disk) is an error naming `path`.
 pub fn stage_las(path: &Path, cloud: &PointCloud) -> Result<StagedFile, StageError> {
     cloud
         .check_lengths()
@@ -193,11 +194,42 @@ pub fn stage_las(path: &Path, cloud: &PointCloud) -> Result<StagedFile, StageErr
         .extension()
         .and_then(|e| e.to_str())
         .is_some_and(|e| e.eq_ignore_ascii_case("laz"));
+    StagedFile::write(path, |file| write_las_to(file, cloud, compress))
+}
+
+/// Writes `cloud` as a complete LAS (or, with `compress`, LAZ) file into `sink`, and flushes
+/// it. The first I/O error of `sink` is returned; the writer never panics on one (the `las`
+/// crate's writer closes itself on drop and panics when that fails, so it only ever sees a
+/// sink that stops failing after the first error, see [`Latch`]).
+pub fn write_las_to<W>(sink: W, cloud: &PointCloud, compress: bool) -> Result<(), String>
+where
+    W: Write + Seek + Send + Sync + 'static,
+{
+    let sink = Latch::new(sink);
+    let first_error = sink.error.clone();
+    let io_error = || first_error.lock().unwrap_or_else(|p| p.into_inner()).take();
+    let written = write_points(BufWriter::with_capacity(1 << 20, sink), cloud, compress);
+    // The sink's own error (ENOSPC...) says more than what the las crate made of it.
+    match (io_error(), written) {
+        (Some(e), _) => Err(e),
+        (None, r) => r,
+    }
+}
+
+fn write_points<W>(
+    sink: BufWriter<Latch<W>>,
+    cloud: &PointCloud,
+    compress: bool,
+) -> Result<(), String>
+where
+    W: Write + Seek + Send + Sync + 'static,
+{
     let extra = present(cloud);
     let extra_len: usize = extra.iter().map(|f| f.1.size()).sum();
+    let err = |e: las::Error| e.to_string();
 
     let mut builder = Builder::from((1, 4));
-    builder.point_format = las::point::Format::new(6).map_err(las_err(path))?;
+    builder.point_format = las::point::Format::new(6).map_err(err)?;
     builder.point_format.extra_bytes = extra_len as u16;
     builder.point_format.is_compressed = compress;
     builder.generating_software = format!("bedscan {}", env!("CARGO_PKG_VERSION"));
@@ -234,7 +266,7 @@ pub fn stage_las(path: &Path, cloud: &PointCloud) -> Result<StagedFile, StageErr
         description: "bedscan cloud columns".into(),
         data: meta.to_string().into_bytes(),
     });
-    let header = builder.into_header().map_err(las_err(path))?;
+    let header = builder.into_header().map_err(err)?;
 
     // Extra bytes of every point, built in parallel (the LAS writer itself is sequential).
     let extra_bytes: Vec<u8> = (0..cloud.len())
@@ -274,31 +306,88 @@ pub fn stage_las(path: &Path, cloud: &PointCloud) -> Result<StagedFile, StageErr
         })
         .collect();
 
-    StagedFile::write(path, |file| {
-        let mut writer = las::Writer::new(BufWriter::with_capacity(1 << 20, file), header)
-            .map_err(|e| e.to_string())?;
-        for i in 0..cloud.len() {
-            let label = cloud.label.as_ref().map_or(0, |c| c[i]);
-            let point = Point {
-                x: cloud.x[i] as f64,
-                y: cloud.y[i] as f64,
-                z: cloud.z[i] as f64,
-                intensity: cloud.intensity.as_ref().map_or(0, |c| c[i]),
-                return_number: 1,
-                number_of_returns: 1,
-                classification: las::point::Classification::new(label)
-                    .map_err(|e| format!("point {i}: label {label}: {e}"))?,
-                point_source_id: cloud.scan_index.as_ref().map_or(0, |c| c[i] as u16),
-                gps_time: Some(cloud.time_s.as_ref().map_or(0.0, |c| c[i])),
-                extra_bytes: extra_bytes[i * extra_len..(i + 1) * extra_len].to_vec(),
-                ..Default::default()
-            };
-            writer
-                .write_point(point)
-                .map_err(|e| format!("point {i}: {e}"))?;
+    let mut writer = las::Writer::new(sink, header).map_err(err)?;
+    for i in 0..cloud.len() {
+        let label = cloud.label.as_ref().map_or(0, |c| c[i]);
+        let point = Point {
+            x: cloud.x[i] as f64,
+            y: cloud.y[i] as f64,
+            z: cloud.z[i] as f64,
+            intensity: cloud.intensity.as_ref().map_or(0, |c| c[i]),
+            return_number: 1,
+            number_of_returns: 1,
+            classification: las::point::Classification::new(label)
+                .map_err(|e| format!("point {i}: label {label}: {e}"))?,
+            point_source_id: cloud.scan_index.as_ref().map_or(0, |c| c[i] as u16),
+            gps_time: Some(cloud.time_s.as_ref().map_or(0.0, |c| c[i])),
+            extra_bytes: extra_bytes[i * extra_len..(i + 1) * extra_len].to_vec(),
+            ..Default::default()
+        };
+        writer
+            .write_point(point)
+            .map_err(|e| format!("point {i}: {e}"))?;
+    }
+    // Close (header and LAZ chunk table), then flush the buffer: both can meet a full disk.
+    let buffered = writer.into_inner().map_err(err)?;
+    buffered.into_inner().map_err(|e| e.error().to_string())?;
+    Ok(())
+}
+
+/// A sink that keeps its first I/O error and, after it, accepts and drops everything. The
+/// `las` writer closes itself when dropped and panics if that fails: behind a latch that
+/// close cannot fail, and [`write_las_to`] reports the first error instead.
+struct Latch<W> {
+    inner: W,
+    error: Arc<Mutex<Option<String>>>,
+}
+
+impl<W> Latch<W> {
+    fn new(inner: W) -> Self {
+        Latch {
+            inner,
+            error: Arc::default(),
         }
-        writer.close().map_err(|e| e.to_string())
-    })
+    }
+    fn check<T>(&mut self, fallback: T, r: std::io::Result<T>) -> std::io::Result<T> {
+        let mut error = self.error.lock().unwrap_or_else(|p| p.into_inner());
+        if error.is_some() {
+            return Ok(fallback);
+        }
+        r.inspect_err(|e| *error = Some(e.to_string()))
+    }
+    fn failed(&self) -> bool {
+        self.error
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .is_some()
+    }
+}
+
+impl<W: Write> Write for Latch<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.failed() {
+            return Ok(buf.len());
+        }
+        let r = self.inner.write(buf);
+        self.check(buf.len(), r)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        if self.failed() {
+            return Ok(());
+        }
+        let r = self.inner.flush();
+        self.check((), r)
+    }
+}
+
+impl<W: Seek> Seek for Latch<W> {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        if self.failed() {
+            return Ok(0);
+        }
+        let r = self.inner.seek(pos);
+        self.check(0, r)
+    }
 }
 
 /// Writes `cloud` to `path` atomically.

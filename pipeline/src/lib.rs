@@ -21,6 +21,7 @@ pub mod data;
 pub mod error;
 pub mod exec;
 pub mod geom;
+pub mod input;
 pub mod labels;
 pub mod las;
 pub mod measurement;

@@ -53,10 +53,11 @@ impl Pipeline {
 
     fn plan_with(&self, registry: &Registry, validate_only: bool) -> Result<Plan, ConfigErrors> {
         let mut errors = vec![];
+        let mut warnings = vec![];
         let mut built: Vec<Option<(Arc<dyn DynStage>, Ports)>> = vec![];
         for spec in &self.stages {
             built.push(
-                match build_stage(spec, registry, validate_only, pipeline_dir(&self.file)) {
+                match build_stage(spec, registry, validate_only, pipeline_dir(&self.file), &mut warnings) {
                     Ok(b) => Some(b),
                     Err(e) => {
                         errors.push(e);
@@ -160,7 +161,6 @@ impl Pipeline {
             let to_ports = &built[to].as_ref().expect("built").1;
             graph[e] = carried(from_ports, to_ports);
         }
-        let mut warnings = vec![];
         let stages: Vec<PlannedStage> = self
             .stages
             .iter()
@@ -209,11 +209,14 @@ fn pipeline_dir(file: &Path) -> PathBuf {
         .to_path_buf()
 }
 
+/// Builds one stage; what its options leave to the run (`BuildContext::defer_to_run`, only
+/// under validate) goes to `warnings`.
 fn build_stage(
     spec: &StageSpec,
     registry: &Registry,
     validate_only: bool,
     pipeline_dir: PathBuf,
+    warnings: &mut Vec<ConfigError>,
 ) -> Result<(Arc<dyn DynStage>, Ports), ConfigError> {
     let Some(ty) = registry.get(&spec.type_name) else {
         let help = did_you_mean(&spec.type_name, registry.names())
@@ -229,8 +232,13 @@ fn build_stage(
         stage_id: spec.id.clone(),
         validate_only,
         pipeline_dir: Some(pipeline_dir),
+        ..Default::default()
     };
-    match ty.build(&spec.options, &ctx) {
+    let result = ty.build(&spec.options, &ctx);
+    for e in std::mem::take(&mut *ctx.deferred.lock().unwrap_or_else(|p| p.into_inner())) {
+        warnings.push(stage_config_error(spec, &e, Some("a run needs this")));
+    }
+    match result {
         Ok(stage) => {
             let stage: Arc<dyn DynStage> = Arc::from(stage);
             let ports = stage.ports();
@@ -250,13 +258,37 @@ fn build_stage(
                     }),
             )
         }
-        Err(BuildError::Stage(e)) => {
-            let mark = match &e {
-                StageError::Param { param, .. } => spec.option_mark(param),
-                _ => spec.mark.clone(),
-            };
-            Err(ConfigError::new(&mark, e.to_string()).stage(&spec.id))
-        }
+        Err(BuildError::Stage(e)) => Err(stage_config_error(spec, &e, None)),
+    }
+}
+
+/// A stage's error as a configuration problem at the option it blames, with the params that
+/// set the options it names; `prefix` goes before the message.
+fn stage_config_error(spec: &StageSpec, e: &StageError, prefix: Option<&str>) -> ConfigError {
+    let message = match prefix {
+        Some(p) => format!("{p}: {e}"),
+        None => e.to_string(),
+    };
+    let error = ConfigError::new(&option_mark(spec, e), message).stage(&spec.id);
+    match stage_error_help(spec, e) {
+        Some(help) => error.help(help),
+        None => error,
+    }
+}
+
+/// Where an error of a stage points: the option it blames, else the stage.
+pub(crate) fn option_mark(spec: &StageSpec, e: &StageError) -> crate::yaml::Mark {
+    match e {
+        StageError::Param { param, .. } => spec.option_mark(param),
+        _ => spec.mark.clone(),
+    }
+}
+
+/// Which pipeline params set the options an error names ([`StageSpec::param_help`]).
+pub(crate) fn stage_error_help(spec: &StageSpec, e: &StageError) -> Option<String> {
+    match e {
+        StageError::Param { param, message } => spec.param_help(param, message),
+        _ => None,
     }
 }
 

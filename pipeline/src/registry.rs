@@ -17,6 +17,10 @@ pub trait DynStage: Send + Sync {
     fn streaming(self: Arc<Self>, _ctx: &RunContext) -> Option<Box<dyn StreamingStage>> {
         None
     }
+    /// See [`Stage::output_files`].
+    fn output_files(&self) -> Vec<(std::path::PathBuf, String)> {
+        vec![]
+    }
 }
 
 impl<S: Stage> DynStage for S {
@@ -28,6 +32,9 @@ impl<S: Stage> DynStage for S {
     }
     fn streaming(self: Arc<Self>, ctx: &RunContext) -> Option<Box<dyn StreamingStage>> {
         Stage::streaming(self, ctx)
+    }
+    fn output_files(&self) -> Vec<(std::path::PathBuf, String)> {
+        Stage::output_files(self)
     }
 }
 

@@ -24,6 +24,24 @@ pub struct BuildContext {
     pub validate_only: bool,
     /// The directory of the top pipeline file (what `${pipeline_dir}` is), when there is one.
     pub pipeline_dir: Option<std::path::PathBuf>,
+    /// Problems that only a run settles (see [`BuildContext::defer_to_run`]).
+    pub deferred: std::sync::Arc<std::sync::Mutex<Vec<StageError>>>,
+}
+
+impl BuildContext {
+    /// A problem of the options that the user settles when running (a param given on the
+    /// command line, like the platform-angle source): an error for a run; under `bedscan
+    /// validate` it is kept (the plan shows it as a warning) and the stage builds anyway.
+    pub fn defer_to_run(&self, error: StageError) -> Result<(), StageError> {
+        if !self.validate_only {
+            return Err(error);
+        }
+        self.deferred
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(error);
+        Ok(())
+    }
 }
 
 /// Context while a stage runs.
@@ -31,6 +49,11 @@ pub struct BuildContext {
 pub struct RunContext {
     pub stage_id: String,
     pub progress: Progress,
+    /// Where a stage writes a file of its own (a calibration file...): the engine commits it
+    /// together with the run's dumps and report.json at the end of a successful run, or
+    /// removes it (`RunContext::default()` commits at once). Declare the path in
+    /// [`Stage::output_files`] so the run checks it before any work starts.
+    pub outputs: crate::atomic::StagedOutputs,
 }
 
 /// Progress reporting for long stages. A no-op unless the engine attached a bar (stderr is a
@@ -81,5 +104,11 @@ pub trait Stage: Send + Sync + Sized + 'static {
     fn streaming(self: Arc<Self>, ctx: &RunContext) -> Option<Box<dyn StreamingStage>> {
         let _ = ctx;
         None
+    }
+
+    /// The files the stage will write through [`RunContext::outputs`], each with what it is
+    /// ("the calibration file"): the engine checks them before the run starts.
+    fn output_files(&self) -> Vec<(std::path::PathBuf, String)> {
+        vec![]
     }
 }

@@ -182,6 +182,7 @@ pub fn parse(text: &str, file: &Arc<str>) -> Result<Node, SyntaxError> {
         stack: vec![],
         anchors: vec![],
         root: None,
+        nodes: 0,
     };
     loop {
         let (event, marker) = parser.next_token().map_err(|e| SyntaxError {
@@ -204,12 +205,31 @@ pub fn parse(text: &str, file: &Arc<str>) -> Result<Node, SyntaxError> {
         .unwrap_or_else(|| Node::new(Value::Null, Mark::new(file, 1, 1))))
 }
 
-/// Reads and parses a file.
+/// The largest pipeline (or calibration) file read, bytes.
+pub const MAX_DOCUMENT_BYTES: u64 = 16 << 20;
+/// The most nodes a document may expand to, aliases counted at each use: an alias bomb
+/// (`a: &a [x, x]`, `b: &b [*a, *a]`, ...) is refused instead of exhausting the memory.
+pub const MAX_NODES: usize = 1_000_000;
+
+/// Reads and parses a file (a regular file of at most [`MAX_DOCUMENT_BYTES`]).
 pub fn parse_file(path: &Path) -> Result<Node, SyntaxError> {
     let file: Arc<str> = path.display().to_string().into();
-    let text = std::fs::read_to_string(path).map_err(|e| SyntaxError {
+    let bytes =
+        crate::input::read_limited(path, "the pipeline file", MAX_DOCUMENT_BYTES).map_err(|e| {
+            SyntaxError {
+                mark: Mark::new(&file, 1, 1),
+                message: match e {
+                    crate::StageError::File { message, .. } => message,
+                    e => e.to_string(),
+                },
+            }
+        })?;
+    let text = String::from_utf8(bytes).map_err(|e| SyntaxError {
         mark: Mark::new(&file, 1, 1),
-        message: format!("cannot read the file: {e}"),
+        message: format!(
+            "not UTF-8 text (byte offset {})",
+            e.utf8_error().valid_up_to()
+        ),
     })?;
     parse(&text, &file)
 }
@@ -222,8 +242,11 @@ enum Open {
 struct Builder {
     file: Arc<str>,
     stack: Vec<Open>,
-    anchors: Vec<(usize, Node)>,
+    /// Anchored nodes with their size in nodes.
+    anchors: Vec<(usize, Node, usize)>,
     root: Option<Node>,
+    /// Nodes built so far, an alias counting as the size of its target.
+    nodes: usize,
 }
 
 impl Builder {
@@ -236,11 +259,16 @@ impl Builder {
         let mark = self.mark(marker);
         match event {
             Event::Scalar(text, style, anchor, _tag) => {
+                self.count(1, &mark)?;
                 let value = resolve_scalar(text, style);
                 self.push(Node::new(value, mark), anchor)?;
             }
-            Event::SequenceStart(anchor, _) => self.stack.push(Open::Seq(vec![], mark, anchor)),
+            Event::SequenceStart(anchor, _) => {
+                self.count(1, &mark)?;
+                self.stack.push(Open::Seq(vec![], mark, anchor))
+            }
             Event::MappingStart(anchor, _) => {
+                self.count(1, &mark)?;
                 self.stack.push(Open::Map(vec![], None, mark, anchor))
             }
             Event::SequenceEnd | Event::MappingEnd => {
@@ -264,14 +292,16 @@ impl Builder {
                 self.push(node, anchor)?;
             }
             Event::Alias(id) => {
-                let Some((_, target)) = self.anchors.iter().rev().find(|(a, _)| *a == id) else {
+                let Some(k) = self.anchors.iter().rposition(|(a, ..)| *a == id) else {
                     return Err(SyntaxError {
                         mark,
                         message: "alias to an unknown anchor".into(),
                     });
                 };
+                // Counted before the copy is made, so a bomb stops before it allocates.
+                self.count(self.anchors[k].2, &mark)?;
                 // The alias takes the anchored value but is reported where it is used.
-                let node = Node::new(target.value.clone(), mark);
+                let node = Node::new(self.anchors[k].1.value.clone(), mark);
                 self.push(node, 0)?;
             }
             Event::StreamStart | Event::DocumentStart | Event::DocumentEnd | Event::Nothing => {}
@@ -280,9 +310,24 @@ impl Builder {
         Ok(())
     }
 
+    /// Counts `n` more nodes against [`MAX_NODES`].
+    fn count(&mut self, n: usize, mark: &Mark) -> Result<(), SyntaxError> {
+        self.nodes = self.nodes.saturating_add(n);
+        if self.nodes > MAX_NODES {
+            return Err(SyntaxError {
+                mark: mark.clone(),
+                message: format!(
+                    "the document expands to more than {MAX_NODES} values (aliases counted at each use): \
+                     an alias bomb, or a pipeline far larger than any real one; write the values out"
+                ),
+            });
+        }
+        Ok(())
+    }
+
     fn push(&mut self, node: Node, anchor: usize) -> Result<(), SyntaxError> {
         if anchor > 0 {
-            self.anchors.push((anchor, node.clone()));
+            self.anchors.push((anchor, node.clone(), node_count(&node)));
         }
         match self.stack.last_mut() {
             None => self.root = Some(node),
@@ -301,6 +346,20 @@ impl Builder {
             },
         }
         Ok(())
+    }
+}
+
+/// How many nodes `node` holds (itself included).
+fn node_count(node: &Node) -> usize {
+    match &node.value {
+        Value::Seq(items) => 1 + items.iter().map(node_count).sum::<usize>(),
+        Value::Map(items) => {
+            1 + items
+                .iter()
+                .map(|(k, v)| node_count(k) + node_count(v))
+                .sum::<usize>()
+        }
+        _ => 1,
     }
 }
 

@@ -6,7 +6,7 @@ description: >
   plane and its inlier count. See docs/benchmarks.md.
 params:
   cloud: cloud.las
-  out_las: out/plane.las
+  out_las: plane.las
   threshold: 0.02
   iterations: 1000
 stages:

@@ -6,7 +6,7 @@ description: >
   stage's wall time; report.json has the counts. See docs/benchmarks.md.
 params:
   cloud: cloud.las
-  out_las: out/sor.las
+  out_las: sor.las
   k: 16
   std_ratio: 1.0
 stages:

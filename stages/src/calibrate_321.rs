@@ -494,7 +494,14 @@ impl Stage for Calibrate321 {
         }
     }
 
-    fn run(&self, input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
+    fn output_files(&self) -> Vec<(PathBuf, String)> {
+        match self.config.output.as_str() {
+            "" => vec![],
+            path => vec![(PathBuf::from(path), "the calibration file".into())],
+        }
+    }
+
+    fn run(&self, input: &Input, ctx: &RunContext) -> Result<Output, StageError> {
         let cal = match &self.givens {
             Some(Source::Planes(planes)) => self.calibrate_planes(planes)?,
             Some(Source::Pairs(pairs)) => self.calibrate_pairs(pairs)?,
@@ -504,7 +511,8 @@ impl Stage for Calibrate321 {
             StageError::failed(format!("the calibration is not a rigid motion: {m}"))
         })?;
         if !self.config.output.is_empty() {
-            cal.save(&PathBuf::from(&self.config.output))?;
+            // Committed with the run's other outputs, or not at all.
+            cal.stage(&PathBuf::from(&self.config.output), &ctx.outputs)?;
         }
         let summary = summary_of(&cal, &self.config.output);
         let warnings =

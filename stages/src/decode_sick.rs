@@ -1037,11 +1037,13 @@ impl Stage for DecodeSick {
     }
 
     fn run(&self, _input: &Input, _ctx: &RunContext) -> Result<Output, StageError> {
+        // A FIFO would block and /dev/zero never end: only whole regular files.
+        bedscan_pipeline::input::check_regular(&self.path(), "capture")?;
         let cap = bedscan_sick::read_capture_with(&self.path(), &self.options())
             .map_err(|e| self.capture_error(e))?;
         self.check_scans(&cap)?;
         let (cloud, table, summary) = self.build(&cap)?;
-        self.output(cloud, table, summary)
+        self.output(&cap, cloud, table, summary)
     }
 
     /// The capture's bytes as they arrive, each telegram decoded once it is complete
@@ -1119,6 +1121,7 @@ impl DecodeSick {
     /// The stage's output from its cloud, or the error of a cloud without points.
     fn output(
         &self,
+        cap: &Capture,
         cloud: PointCloud,
         table: ScanTable,
         summary: serde_json::Value,
@@ -1133,9 +1136,53 @@ impl DecodeSick {
             ));
         }
         let mut out = Output::cloud(cloud).with_summary(summary);
+        out.warnings = capture_warnings(cap);
         out.scans = Some(Arc::new(table));
         Ok(out)
     }
+}
+
+/// What makes a decoded capture doubtful although it decoded: time stamps that go back (the
+/// same sweep recorded twice, or two recordings concatenated: the cloud would hold both) and
+/// bad pieces skipped under `on_error: skip` (a recording cut short gives part of a sweep).
+fn capture_warnings(cap: &Capture) -> Vec<String> {
+    let mut warnings = vec![];
+    let backwards: Vec<(&bedscan_sick::ScanRecord, &bedscan_sick::ScanRecord)> = cap
+        .scans
+        .windows(2)
+        .filter(|w| w[1].time_us < w[0].time_us)
+        .map(|w| (&w[0], &w[1]))
+        .collect();
+    if let Some((before, at)) = backwards.first() {
+        warnings.push(format!(
+            "the scanner's time stamps go back {} time(s), first at telegram {} (byte offset {}): from {:.6} s to {:.6} s. \
+             Is the capture one sweep recorded twice, or two recordings joined? The cloud holds both; give one sweep per capture",
+            backwards.len(),
+            at.telegram_index,
+            at.byte_offset,
+            before.time_us as f64 * 1e-6,
+            at.time_us as f64 * 1e-6
+        ));
+    }
+    if let (Some(first), Some(last)) = (cap.errors.first(), cap.errors.last()) {
+        let cut = cap
+            .scans
+            .last()
+            .is_none_or(|s| last.byte_offset > s.byte_offset);
+        warnings.push(format!(
+            "{} bad piece(s) of {} bytes skipped (on_error: skip), first: {first}{}",
+            cap.errors.len(),
+            cap.stats.bytes_dropped,
+            if cut {
+                format!(
+                    "; the capture ends in a bad piece ({last}): the recording was cut short and the sweep may be incomplete"
+                )
+            } else {
+                String::new()
+            }
+        ));
+    }
+    warnings
 }
 
 #[cfg(test)]

@@ -23,18 +23,53 @@ use schemars::JsonSchema;
 use serde::Deserialize;
 use serde_json::json;
 
-/// Why a sweep has no platform angle, and what to set. The shipped pipelines map these
-/// options to the params `encoder`, `ticks_per_rev` (with `zero_ticks`) and `rate_deg_s`.
-const NO_ANGLE_SOURCE: &str = "no platform angle source: give encoder_log, ticks_per_rev or \
-    rate_deg_s (with a shipped pipeline: --set encoder=FILE for an encoder log, \
-    --set ticks_per_rev=N --set zero_ticks=N for the telegrams' encoder block, \
-    --set rate_deg_s=R for a constant platform rate, 0 for a standing scanner)";
-
 mod streaming;
+/// How the platform angle of a beam is known (docs/angle-source.md has an example of each).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum AngleSource {
+    /// The first of `encoder_log`, `ticks_per_rev`, `rate_deg_s` that is given.
+    #[default]
+    Auto,
+    /// An encoder log CSV (`encoder_log`).
+    EncoderLog,
+    /// The telegrams' encoder block (`ticks_per_rev` and `zero_ticks`).
+    EncoderBlock,
+    /// A constant rate (`rate_deg_s`; 0 for a standing scanner).
+    Rate,
+}
+
+impl AngleSource {
+    fn name(self) -> &'static str {
+        match self {
+            AngleSource::Auto => "auto",
+            AngleSource::EncoderLog => "encoder_log",
+            AngleSource::EncoderBlock => "encoder_block",
+            AngleSource::Rate => "rate",
+        }
+    }
+}
+
+/// What to say when no angle source is chosen: the stage's options, and the params the
+/// shipped pipelines map them to (`encoder`, `ticks_per_rev` with `zero_ticks`,
+/// `rate_deg_s`), since a user of those sets params, not options.
+const NO_ANGLE_SOURCE: &str =
+    "no platform angle source: choose `angle_source`: `encoder_log` with \
+`encoder_log` (a CSV time_us,alpha_deg), `encoder_block` with `ticks_per_rev` and `zero_ticks` \
+(the telegrams' encoder block), or `rate` with `rate_deg_s` (0 for a standing scanner); \
+with a shipped pipeline: --set encoder=FILE for an encoder log, \
+--set ticks_per_rev=N --set zero_ticks=N for the telegrams' encoder block, \
+--set rate_deg_s=R for a constant platform rate (0 for a standing scanner); \
+docs/angle-source.md has an example of each";
 
 #[derive(Clone, Debug, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DeskewConfig {
+    /// Where the platform angle comes from: `encoder_log`, `encoder_block`, `rate`, or
+    /// `auto` (the first given of `encoder_log`, `ticks_per_rev`, `rate_deg_s`). An explicit
+    /// choice needs its options and refuses those of the other sources.
+    #[serde(default)]
+    pub angle_source: AngleSource,
     /// Encoder log CSV with header `time_us,alpha_deg`: time on the scanner's unwrapped
     /// microsecond time line, platform angle in degrees, continuous (no wrap at 360).
     /// Empty string: not given. Takes precedence over the other sources.
@@ -45,9 +80,10 @@ pub struct DeskewConfig {
     /// telegram's stamp. Used when `encoder_log` is not given.
     #[serde(default)]
     pub ticks_per_rev: Option<f64>,
-    /// Encoder-block tick count (unwrapped) at alpha = 0.
+    /// Encoder-block tick count (unwrapped) at alpha = 0: a number of the bay's mount,
+    /// needed with `ticks_per_rev` (no default: a wrong zero turns the whole cloud).
     #[serde(default)]
-    pub zero_ticks: i64,
+    pub zero_ticks: Option<i64>,
     /// Encoder-block direction: 1 when ticks grow with alpha (counter-clockwise about
     /// +z1), -1 otherwise.
     #[serde(default = "default_sign")]
@@ -77,9 +113,18 @@ pub struct DeskewConfig {
     #[serde(default)]
     pub calibration: String,
     /// Largest share (0..1) of beams outside the platform-angle samples that may be
-    /// dropped before the stage fails.
+    /// dropped before the stage fails (any dropped beam is a warning).
     #[serde(default = "default_max_drop_share")]
     pub max_drop_share: f64,
+    /// Fastest plausible platform speed, degrees per second. A sampled angle (encoder log or
+    /// block) that moves faster between two samples is an error: a spike, a wrap at 360
+    /// (the log must be continuous) or a wrong unit. Also bounds `rate_deg_s`.
+    #[serde(default = "default_max_rate")]
+    pub max_rate_deg_s: f64,
+    /// Largest change of the platform speed between one pair of samples and the median of
+    /// its neighbours, degrees per second: above it the stage warns (a glitch in the log).
+    #[serde(default = "default_max_rate_change")]
+    pub max_rate_change_deg_s: f64,
 }
 
 fn default_sign() -> i8 {
@@ -90,6 +135,12 @@ fn default_r() -> f64 {
 }
 fn default_max_drop_share() -> f64 {
     0.01
+}
+fn default_max_rate() -> f64 {
+    180.0
+}
+fn default_max_rate_change() -> f64 {
+    10.0
 }
 
 /// Where alpha comes from.
@@ -178,11 +229,63 @@ impl NearbySinCos {
     }
 }
 
+/// Checks a sampled platform angle against the scanner's time line: between two samples the
+/// platform turns at most `max_rate` deg/s (faster is an error: a spike, a wrap at 360, a
+/// wrong unit), and its speed differs from the median of its 8 neighbouring intervals by at
+/// most `max_change` deg/s (more is a warning). `place(k)` names sample k in messages.
+fn check_samples(
+    t: &[f64],
+    alpha: &[f64],
+    (max_rate, max_change): (f64, f64),
+    place: &dyn Fn(usize) -> String,
+) -> Result<Vec<String>, StageError> {
+    let speed: Vec<f64> = (1..t.len())
+        .map(|k| (alpha[k] - alpha[k - 1]) / (t[k] - t[k - 1]))
+        .collect();
+    if let Some(k) = speed.iter().position(|v| v.abs() > max_rate) {
+        return Err(StageError::failed(format!(
+            "{}: the platform angle moves {:+.3} deg in {:.3} ms since the sample before, {:.0} deg/s (limit \
+             max_rate_deg_s {max_rate}): a spike, an angle wrapped at 360 (it must be continuous) or a wrong unit; \
+             fix the angle, or raise max_rate_deg_s if the platform really turns that fast",
+            place(k + 1),
+            alpha[k + 1] - alpha[k],
+            (t[k + 1] - t[k]) * 1e3,
+            speed[k]
+        )));
+    }
+    const HALF_WINDOW: usize = 4;
+    let mut jumps = (0..speed.len()).filter_map(|k| {
+        let window = &speed[k.saturating_sub(HALF_WINDOW)..(k + HALF_WINDOW + 1).min(speed.len())];
+        let mut sorted = window.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        ((speed[k] - median).abs() > max_change).then_some((k, median))
+    });
+    let Some((first, median)) = jumps.next() else {
+        return Ok(vec![]);
+    };
+    Ok(vec![format!(
+        "{}: the platform speed jumps to {:.2} deg/s where its neighbours turn at {:.2} deg/s (limit \
+         max_rate_change_deg_s {max_change}; {} such place(s)): a glitch of the angle, the beams near it may be misplaced",
+        place(first + 1),
+        speed[first],
+        median,
+        1 + jumps.count()
+    )])
+}
+
 /// Reads an encoder log: header `time_us,alpha_deg`, then strictly increasing times.
 /// Errors name `file:line:column`.
 pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| StageError::file(path, format!("cannot read encoder log: {e}")))?;
+    read_encoder_log_lines(path).map(|(t, alpha, _)| (t, alpha))
+}
+
+/// Sample times (s), angles (deg) and the 1-based line of each sample.
+type EncoderLog = (Vec<f64>, Vec<f64>, Vec<usize>);
+
+/// [`read_encoder_log`], with the line of each sample.
+fn read_encoder_log_lines(path: &Path) -> Result<EncoderLog, StageError> {
+    let text = bedscan_pipeline::input::read_to_string(path, "encoder log")?;
     let at = |line: usize, col: usize, msg: String| {
         StageError::file(path, format!("line {line}:{col}: {msg}"))
     };
@@ -201,7 +304,7 @@ pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError>
         }
         None => return Err(StageError::file(path, "encoder log is empty")),
     }
-    let (mut t, mut a) = (Vec::new(), Vec::new());
+    let (mut t, mut a, mut line_numbers) = (Vec::new(), Vec::new(), Vec::new());
     for (i, line) in lines {
         let mut col = 1;
         let mut vals = [0.0; 2];
@@ -240,6 +343,7 @@ pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError>
         }
         t.push(ts);
         a.push(vals[1]);
+        line_numbers.push(i + 1);
     }
     if t.len() < 2 {
         return Err(StageError::file(
@@ -250,7 +354,7 @@ pub fn read_encoder_log(path: &Path) -> Result<(Vec<f64>, Vec<f64>), StageError>
             ),
         ));
     }
-    Ok((t, a))
+    Ok((t, a, line_numbers))
 }
 
 /// Beams per unit of parallel work (each carries an interpolation hint and a sin/cos
@@ -271,8 +375,62 @@ fn column_from_fn<T: Copy + Default + Send + Sync>(
     out
 }
 
+/// The angle source the options choose, or why they choose none or several.
+fn choose_source(c: &DeskewConfig) -> Result<AngleSource, StageError> {
+    let given = [
+        (
+            AngleSource::EncoderLog,
+            "encoder_log",
+            !c.encoder_log.is_empty(),
+        ),
+        (
+            AngleSource::EncoderBlock,
+            "ticks_per_rev",
+            c.ticks_per_rev.is_some(),
+        ),
+        (AngleSource::Rate, "rate_deg_s", c.rate_deg_s.is_some()),
+    ];
+    let source = match c.angle_source {
+        AngleSource::Auto => match given.iter().find(|g| g.2) {
+            Some(g) => g.0,
+            None => return Err(StageError::param("angle_source", NO_ANGLE_SOURCE)),
+        },
+        chosen => {
+            let (_, option, is_given) = given.iter().find(|g| g.0 == chosen).expect("listed");
+            if !is_given {
+                return Err(StageError::param(
+                    *option,
+                    format!(
+                        "`angle_source` is {}, which needs `{option}`",
+                        chosen.name()
+                    ),
+                ));
+            }
+            if let Some((_, other, _)) = given.iter().find(|g| g.0 != chosen && g.2) {
+                return Err(StageError::param(
+                    "angle_source",
+                    format!(
+                        "`angle_source` is {}, but `{other}` (another source) is given too: leave it empty or choose that source",
+                        chosen.name()
+                    ),
+                ));
+            }
+            chosen
+        }
+    };
+    if source == AngleSource::EncoderBlock && c.zero_ticks.is_none() {
+        return Err(StageError::param(
+            "zero_ticks",
+            "the telegram encoder block needs `zero_ticks`, the tick count at alpha = 0 (a number of the bay's mount)",
+        ));
+    }
+    Ok(source)
+}
+
 pub struct Deskew {
     config: DeskewConfig,
+    /// The chosen angle source (never `Auto` once built for a run).
+    source: AngleSource,
     range_offset_m: f64,
     /// From the calibration: the range error's part per degree of SICK angle from 90 deg.
     range_slope_m_per_deg: f64,
@@ -280,25 +438,58 @@ pub struct Deskew {
 }
 
 impl Deskew {
+    /// The angle source and its name, and the warnings of its checks ([`check_samples`]).
     fn alpha_source(
         &self,
         times: &[f64],
         scans: Option<&ScanTable>,
-    ) -> Result<(AlphaSource, String), StageError> {
+    ) -> Result<(AlphaSource, String, Vec<String>), StageError> {
         let c = &self.config;
-        if !c.encoder_log.is_empty() {
-            let (t, alpha) = read_encoder_log(Path::new(&c.encoder_log))?;
-            return Ok((AlphaSource::Samples { t, alpha }, "encoder_log".into()));
+        let limits = (c.max_rate_deg_s, c.max_rate_change_deg_s);
+        if self.source == AngleSource::EncoderLog {
+            let path = Path::new(&c.encoder_log);
+            let (t, alpha, lines) = read_encoder_log_lines(path)?;
+            let place = |k: usize| {
+                format!(
+                    "encoder log {} line {} (time_us {})",
+                    path.display(),
+                    lines[k],
+                    t[k] * 1e6
+                )
+            };
+            let mut warnings = check_samples(&t, &alpha, limits, &place)?;
+            let (lo, hi) = alpha
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &a| {
+                    (lo.min(a), hi.max(a))
+                });
+            if lo >= -std::f64::consts::TAU - 1e-9
+                && hi <= std::f64::consts::TAU + 1e-9
+                && hi - lo > 0.5
+            {
+                warnings.push(format!(
+                    "encoder log {}: every angle lies within +-2 pi ({lo:.3} .. {hi:.3}) yet it moves by {:.3}: are they radians? alpha_deg must be degrees",
+                    path.display(),
+                    hi - lo
+                ));
+            }
+            return Ok((
+                AlphaSource::Samples { t, alpha },
+                "encoder_log".into(),
+                warnings,
+            ));
         }
-        if let Some(tpr) = c.ticks_per_rev {
+        if let (AngleSource::EncoderBlock, Some(tpr)) = (self.source, c.ticks_per_rev) {
+            let zero_ticks = c.zero_ticks.unwrap_or_default(); // checked by `new`
             let table = scans.ok_or_else(|| {
                 StageError::input("ticks_per_rev needs the telegram encoder block: put deskew directly after decode_sick")
             })?;
-            let (mut t, mut alpha) = (Vec::new(), Vec::new());
+            let (mut t, mut alpha, mut telegrams) = (Vec::new(), Vec::new(), Vec::new());
             for s in &table.scans {
                 let Some(ticks) = s.encoder_ticks else {
                     continue;
                 };
+                telegrams.push((s.telegram_index, s.byte_offset));
                 if let Some(&prev) = t.last() {
                     if s.time_s <= prev {
                         return Err(StageError::failed(format!(
@@ -308,7 +499,7 @@ impl Deskew {
                     }
                 }
                 t.push(s.time_s);
-                alpha.push(c.sign as f64 * (ticks - c.zero_ticks) as f64 * 360.0 / tpr);
+                alpha.push(c.sign as f64 * (ticks - zero_ticks) as f64 * 360.0 / tpr);
             }
             if t.len() < 2 {
                 return Err(StageError::input(format!(
@@ -316,9 +507,18 @@ impl Deskew {
                     t.len()
                 )));
             }
-            return Ok((AlphaSource::Samples { t, alpha }, "encoder_block".into()));
+            let place = |k: usize| {
+                let (index, offset) = telegrams[k];
+                format!("encoder block of telegram {index} (byte offset {offset})")
+            };
+            let warnings = check_samples(&t, &alpha, limits, &place)?;
+            return Ok((
+                AlphaSource::Samples { t, alpha },
+                "encoder_block".into(),
+                warnings,
+            ));
         }
-        if let Some(rate) = c.rate_deg_s {
+        if let (AngleSource::Rate, Some(rate)) = (self.source, c.rate_deg_s) {
             // Beam 0 of the first telegram; without the decoder's table, the earliest beam.
             let t0 = match scans.and_then(|t| t.scans.first()) {
                 Some(first) => first.time_s + c.time_offset_s,
@@ -333,9 +533,10 @@ impl Deskew {
                     t0,
                 },
                 "constant_rate".into(),
+                vec![], // the rate's limit is checked by `new`
             ));
         }
-        Err(StageError::param("encoder_log", NO_ANGLE_SOURCE))
+        Err(StageError::param("angle_source", NO_ANGLE_SOURCE))
     }
 
     /// The columns deskew reads, checked in a cloud in L.
@@ -379,10 +580,10 @@ impl Deskew {
         scans: Option<&ScanTable>,
     ) -> Result<(PointCloud, serde_json::Value), StageError> {
         let (times, _) = self.columns(cloud)?;
-        let (source, source_name) = self.alpha_source(times, scans)?;
+        let (source, source_name, warnings) = self.alpha_source(times, scans)?;
         self.check_beam_angles(cloud)?;
         let all = self.deskew_rows(cloud, 0, &source);
-        self.assemble(cloud, scans, &source, &source_name, vec![all])
+        self.assemble(cloud, scans, &source, &source_name, warnings, vec![all])
     }
 
     /// Deskews every row of `rows` (rows `base..` of the whole input; checked with
@@ -534,6 +735,7 @@ impl Deskew {
         scans: Option<&ScanTable>,
         source: &AlphaSource,
         source_name: &str,
+        mut warnings: Vec<String>,
         runs: Vec<Deskewed>,
     ) -> Result<(PointCloud, serde_json::Value), StageError> {
         let c = &self.config;
@@ -541,10 +743,33 @@ impl Deskew {
         let n = cloud.len();
         let outside: usize = runs.iter().map(|r| r.outside).sum();
         let first_outside = runs.iter().find_map(|r| r.first_outside);
+        let times = cloud.time_s.as_ref().expect("checked by Deskew::columns");
+        // With the telegrams' encoder block the last sample is the last telegram's stamp: the
+        // beams that telegram fires after it can have no angle. Only other drops are news.
+        let unavoidable = match (source, self.source, scans, &cloud.scan_index) {
+            (AlphaSource::Samples { t, .. }, AngleSource::EncoderBlock, Some(table), Some(si))
+                if outside > 0 =>
+            {
+                let t_last = t[t.len() - 1];
+                (0..n)
+                    .into_par_iter()
+                    .filter(|&i| {
+                        times[i] + offset > t_last
+                            && table
+                                .scans
+                                .get(si[i] as usize)
+                                .is_some_and(|s| s.time_s == t_last)
+                    })
+                    .count()
+                    .min(outside)
+            }
+            _ => 0,
+        };
+        // The share that counts against `max_drop_share`: the unavoidable tail is no fault.
         let share = if n == 0 {
             0.0
         } else {
-            outside as f64 / n as f64
+            (outside - unavoidable) as f64 / n as f64
         };
         let telegram_of = |i: usize| -> String {
             let k = cloud.scan_index.as_ref().map(|s| s[i] as usize);
@@ -561,11 +786,11 @@ impl Deskew {
         };
         if share > c.max_drop_share {
             let i = first_outside.expect("share > 0");
+            let outside = outside - unavoidable;
             let range = match source {
                 AlphaSource::Samples { t, .. } => format!("[{:.6}, {:.6}] s", t[0], t[t.len() - 1]),
                 AlphaSource::Rate { .. } => String::new(),
             };
-            let times = cloud.time_s.as_ref().expect("checked by Deskew::columns");
             return Err(StageError::failed(format!(
                 "{outside} of {n} beams ({:.2}%) lie outside the {source_name} samples {range} (limit {:.2}%, option \
                  max_drop_share); first affected: {} at beam time {:.6} s",
@@ -574,6 +799,13 @@ impl Deskew {
                 telegram_of(i),
                 times[i] + offset
             )));
+        }
+        if outside > unavoidable {
+            warnings.push(format!(
+                "{outside} of {n} beams ({:.2}%) lie outside the {source_name} samples and were dropped; first: {} (the angle is never extrapolated: record the encoder over the whole sweep)",
+                share * 100.0,
+                telegram_of(first_outside.expect("outside > 0"))
+            ));
         }
         let parts: Vec<&PointCloud> = runs.iter().map(|r| &r.cloud).collect();
         let out = PointCloud::concat(Frame::Rotation, &parts);
@@ -608,10 +840,12 @@ impl Deskew {
             "beams": n,
             "points": m,
             "dropped_outside_samples": outside,
+            "dropped_after_last_encoder_stamp": unavoidable,
             "dropped_nonpositive_range": n - m - outside,
             "first_dropped": first_outside.map(telegram_of),
             "alpha_min_deg": if m > 0 { Some(amin) } else { None },
             "alpha_max_deg": if m > 0 { Some(amax) } else { None },
+            "warnings": warnings,
         });
         Ok((out, summary))
     }
@@ -678,13 +912,37 @@ impl Stage for Deskew {
                 return Err(StageError::param("rate_deg_s", "must be finite"));
             }
         }
-        if config.encoder_log.is_empty()
-            && config.ticks_per_rev.is_none()
-            && config.rate_deg_s.is_none()
-        {
-            return Err(StageError::param("encoder_log", NO_ANGLE_SOURCE));
+        for (name, limit) in [
+            ("max_rate_deg_s", config.max_rate_deg_s),
+            ("max_rate_change_deg_s", config.max_rate_change_deg_s),
+        ] {
+            if !(limit.is_finite() && limit > 0.0) {
+                return Err(StageError::param(
+                    name,
+                    format!("{limit} must be a positive number of deg/s"),
+                ));
+            }
         }
-        if !config.encoder_log.is_empty() && !Path::new(&config.encoder_log).is_file() {
+        if let Some(r) = config.rate_deg_s {
+            if r.abs() > config.max_rate_deg_s {
+                return Err(StageError::param(
+                    "rate_deg_s",
+                    format!(
+                        "{r} deg/s is faster than `max_rate_deg_s` ({} deg/s): is it in degrees per second?",
+                        config.max_rate_deg_s
+                    ),
+                ));
+            }
+        }
+        let source = match choose_source(&config) {
+            Ok(source) => source,
+            // `bedscan validate` of a pipeline whose user gives the source at run time.
+            Err(e) => {
+                ctx.defer_to_run(e)?;
+                AngleSource::Auto
+            }
+        };
+        if source == AngleSource::EncoderLog && !Path::new(&config.encoder_log).is_file() {
             return Err(StageError::param(
                 "encoder_log",
                 format!("{}: no such file", config.encoder_log),
@@ -721,6 +979,7 @@ impl Stage for Deskew {
             };
         Ok(Deskew {
             config,
+            source,
             range_offset_m,
             range_slope_m_per_deg,
             range_offset_source,
@@ -735,7 +994,9 @@ impl Stage for Deskew {
         let cloud = input.cloud()?;
         let scans = input.scans_opt();
         let (out, summary) = self.apply(cloud, scans.map(|s| s.as_ref()))?;
+        let warnings = serde_json::from_value(summary["warnings"].clone()).unwrap_or_default();
         let mut output = Output::cloud(out).with_summary(summary);
+        output.warnings = warnings;
         output.scans = scans.map(Arc::clone);
         Ok(output)
     }

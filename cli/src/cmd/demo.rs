@@ -102,7 +102,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
             .map_err(|e| Failure::run(format!("writing {}: {e}", dir.display())))?;
     }
     let t_sim = t0.elapsed().as_secs_f64();
-    println!(
+    outln!(
         "bedscan demo: simulated `{}` ({} beams) and `{}` ({} beams) in {t_sim:.2} s",
         cal_sim.truth.scene,
         cal_sim.truth.counts.beams,
@@ -129,7 +129,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         None => Arc::new(Calibration::load(&calibration_file).map_err(Failure::run)?),
     };
     let cal_check = compare_calibration(&calibration, &cal_sim.truth);
-    println!(
+    outln!(
         "calibration ({t_cal:.2} s): rotation error {:.4} deg, origin error {:.2} mm, range offset {:.2} ± {:.2} mm (true {:.2} mm)",
         cal_check.rotation_error_deg,
         cal_check.origin_error_mm,
@@ -168,14 +168,14 @@ pub fn run(args: Args) -> Result<(), Failure> {
         ))
     })?;
     let rows = table_rows(&measurement, &truth.figures);
-    println!(
+    outln!(
         "truck `{}` ({t_truck:.2} s), measured against the simulator's truth:",
         truth.truck_kind
     );
-    print!("{}", format_table(&rows));
-    println!("  (the paper's worst errors, Table 3: length 15.3, width 14.1, height 12.0, A 16.8 mm, omega 0.18 deg)");
+    out!("{}", format_table(&rows));
+    outln!("  (the paper's worst errors, Table 3: length 15.3, width 14.1, height 12.0, A 16.8 mm, omega 0.18 deg)");
     if measurement.repark {
-        println!(
+        outln!(
             "  repark: |omega| is over the truck type's threshold: the truck must be re-parked"
         );
     }
@@ -253,11 +253,12 @@ pub fn run(args: Args) -> Result<(), Failure> {
         );
     }
     files.push(calibration_file);
-    println!("wrote:");
+    outln!("wrote:");
+    let cwd = std::env::current_dir().unwrap_or_default();
     for f in &files {
-        println!("  {}", f.display());
+        outln!("  {}", f.strip_prefix(&cwd).unwrap_or(f).display());
     }
-    println!("done in {:.2} s", t0.elapsed().as_secs_f64());
+    outln!("done in {:.2} s", t0.elapsed().as_secs_f64());
     Ok(())
 }
 
@@ -284,17 +285,25 @@ fn load_scene(path: &Path, speedup: f64) -> Result<Scene, Failure> {
 fn sweep_params(dir: &Path, sim: &Simulation) -> Vec<(String, String)> {
     let truth = &sim.truth;
     let encoder = if sim.encoder_csv.is_some() { dir.join("encoder.csv").display().to_string() } else { String::new() };
+    let angle_source = match (encoder.is_empty(), truth.encoder.ticks_per_rev) {
+        (false, _) => "encoder_log",
+        (true, Some(_)) => "encoder_block",
+        (true, None) => "auto",
+    };
     let mut params = vec![
         ("capture".to_string(), dir.join("capture.cola").display().to_string()),
+        ("angle_source".to_string(), angle_source.to_string()),
         ("encoder".to_string(), encoder),
         ("r_m".to_string(), truth.sensor.r_m.to_string()),
         ("time_offset_s".to_string(), truth.sensor.time_offset_s.to_string()),
     ];
-    if let Some(ticks) = truth.encoder.ticks_per_rev {
-        params.push(("ticks_per_rev".to_string(), ticks.to_string()));
-    }
-    if let Some(zero) = truth.encoder.zero_ticks {
-        params.push(("zero_ticks".to_string(), zero.to_string()));
+    if angle_source == "encoder_block" {
+        if let Some(ticks) = truth.encoder.ticks_per_rev {
+            params.push(("ticks_per_rev".to_string(), ticks.to_string()));
+        }
+        if let Some(zero) = truth.encoder.zero_ticks {
+            params.push(("zero_ticks".to_string(), zero.to_string()));
+        }
     }
     params
 }
@@ -325,7 +334,9 @@ fn run_pipeline(
             .find(|s| s.type_name == *type_name)
         {
             let mark = stage.mark.clone();
-            stage.dump = Some((dump.clone(), mark));
+            // A relative dump path would be inside the run's own folder.
+            let dump = std::path::absolute(dump).unwrap_or_else(|_| dump.clone());
+            stage.dump = Some((dump, mark));
         }
     }
     let plan = pipeline.plan(&registry)?;

@@ -140,9 +140,9 @@ fn work_dir(work: Option<PathBuf>) -> Result<(tempfile::TempDir, PathBuf), Failu
 /// JSON with `--json`, else the text table.
 fn print_as<T: serde::Serialize>(json: bool, value: &T, text: fn(&T) -> String) -> Result<(), Failure> {
     if json {
-        println!("{}", serde_json::to_string_pretty(value).map_err(Failure::run)?);
+        outln!("{}", serde_json::to_string_pretty(value).map_err(Failure::run)?);
     } else {
-        print!("{}", text(value));
+        out!("{}", text(value));
     }
     Ok(())
 }

@@ -31,7 +31,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         Format::Mermaid => bedscan_pipeline::plan::to_mermaid(&plan),
     };
     match args.render {
-        None => print!("{text}"),
+        None => out!("{text}"),
         Some(out) => render_with_dot(&bedscan_pipeline::plan::to_dot(&plan), &out)?,
     }
     Ok(())

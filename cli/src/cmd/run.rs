@@ -26,10 +26,10 @@ pub fn run(args: Args) -> Result<(), Failure> {
     let plan = args.pipeline.plan(false)?;
     let options = RunOptions { out_dir: Some(args.out.clone()), progress: true, threads: args.threads };
     let result = plan.run(&options).map_err(Failure::run)?;
-    println!("pipeline `{}`: {} stages", plan.pipeline.name, result.records.len());
+    outln!("pipeline `{}`: {} stages", plan.pipeline.name, result.records.len());
     for r in &result.records {
         let dump = r.dump.as_ref().map(|d| format!("  -> {}", d.path.display())).unwrap_or_default();
-        println!(
+        outln!(
             "  {:<20} {:<16} {:>9.3} s  {:>9} -> {:>9} pts{}",
             r.id, r.type_name, r.wall_s, r.points_in, r.points_out, dump
         );
@@ -43,7 +43,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         if let Some(m) = &r.measurement {
             for key in ["length_mm", "width_mm", "height_mm", "omega_deg", "repark"] {
                 if let Some(v) = m.get(key) {
-                    println!("      {key}: {v}");
+                    outln!("      {key}: {v}");
                 }
             }
         }
@@ -52,7 +52,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         eprintln!("warning: {w}");
     }
     if let Some(p) = &result.report_path {
-        println!("report: {}", p.display());
+        outln!("report: {}", p.display());
     }
     Ok(())
 }

@@ -33,20 +33,20 @@ pub fn run(args: Args) -> Result<(), Failure> {
     sim.write_dir(&args.out).map_err(Failure::run)?;
     let t = &sim.truth;
     let c = &t.counts;
-    println!(
+    outln!(
         "scene `{}` (seed {}): {} telegrams, {} beams, {} echoes ({} out of range, {} dropped, {} dust) in {wall_s:.2} s",
         t.scene, t.seed, c.telegrams, c.beams, c.echoes, c.no_echo_out_of_range, c.no_echo_dropout, c.dust
     );
     if let Some(bed) = &t.bed {
         let f = &bed.figures;
-        println!(
+        outln!(
             "  bed ({}): length {:.1} mm, width {:.1} mm, height {:.1} mm, omega {:.3} deg, A = ({:.1}, {:.1}, {:.1}) mm",
             bed.truck_kind, f.length_mm, f.width_mm, f.height_mm, f.omega_deg, f.a_mm[0], f.a_mm[1], f.a_mm[2]
         );
     }
     if let Some(target) = &t.calibration_target {
         let o = target.origin_r_m;
-        println!(
+        outln!(
             "  calibration target: o2 in R = ({:.1}, {:.1}, {:.1}) mm, boards at {:.2} deg",
             o[0] * 1e3,
             o[1] * 1e3,
@@ -54,6 +54,6 @@ pub fn run(args: Args) -> Result<(), Failure> {
             target.board_angle_deg
         );
     }
-    println!("  -> {}", args.out.display());
+    outln!("  -> {}", args.out.display());
     Ok(())
 }

@@ -34,14 +34,14 @@ pub fn run(args: Args) -> Result<(), Failure> {
     if args.json {
         let all: serde_json::Map<String, Value> =
             types.iter().map(|t| (t.name().to_string(), t.schema().to_value())).collect();
-        println!("{}", serde_json::to_string_pretty(&all).expect("schemas serialize"));
+        outln!("{}", serde_json::to_string_pretty(&all).expect("schemas serialize"));
         return Ok(());
     }
     if types.is_empty() {
-        println!("no stage types registered");
+        outln!("no stage types registered");
     }
     for t in &types {
-        print!("{}", describe(t.as_ref(), args.stage_type.is_some() || types.len() == 1));
+        out!("{}", describe(t.as_ref(), args.stage_type.is_some() || types.len() == 1));
     }
     Ok(())
 }

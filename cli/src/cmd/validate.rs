@@ -30,7 +30,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         return Ok(());
     }
     let plan = args.pipeline.plan(true)?;
-    println!("{}: ok ({} stages)", file.display(), plan.stages.len());
+    outln!("{}: ok ({} stages)", file.display(), plan.stages.len());
     Ok(())
 }
 

@@ -28,6 +28,7 @@ fn foam_recording(dir: &Path) -> (Truth, Vec<String>) {
         format!("range_offset_m={}", t.sensor.range_bias_m),
         format!("world_from_rotation={}", serde_json::to_string(w).unwrap()),
         format!("sensor_position=[{}, {}, {}]", w[0][3], w[1][3], w[2][3]),
+        "calibration=".into(), // the matrix above instead of a calibration file
     ];
     (t, sets)
 }
@@ -196,6 +197,7 @@ fn a_segment_bed_stage_becomes_the_plugin_with_two_sets() {
         "ticks_per_rev=144000".into(),
         "world_from_rotation=[[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]".into(),
         "sensor_position=[0, 0, 3]".into(),
+        "calibration=".into(),
         format!("segment_builtin.path={}", bands.display()),
         "segment_builtin.isolation=in_process".into(),
         "segment_plugin.isolation=in_process".into(),

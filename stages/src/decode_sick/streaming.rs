@@ -197,7 +197,7 @@ impl StreamingStage for DecodeStream {
         };
         let summary = stage.summary(&cap, &context, &counts, &table, period);
         Ok(Finished {
-            output: stage.output(cloud, table, summary)?,
+            output: stage.output(&cap, cloud, table, summary)?,
             revised: if revised.is_empty() {
                 Revised::None
             } else {

@@ -15,7 +15,7 @@ use std::sync::Arc;
 use bedscan_pipeline::stream::{scan_rows, Delta, Feed, Finished, Revised, StreamingStage};
 use bedscan_pipeline::{Input, Output, PointCloud, ScanInfo, StageError};
 
-use super::{read_encoder_log, AlphaSource, Deskew, Deskewed};
+use super::{read_encoder_log, AlphaSource, AngleSource, Deskew, Deskewed};
 
 /// Rows waiting for their platform angles: one scan's rows (of the whole input).
 struct Waiting {
@@ -43,10 +43,10 @@ impl DeskewStream {
     /// `None` when the options need what a stream cannot give before its end.
     pub(super) fn new(stage: Arc<Deskew>) -> Result<Self, StageError> {
         let c = &stage.config;
-        let (source, from_encoder_block) = if !c.encoder_log.is_empty() {
+        let (source, from_encoder_block) = if stage.source == AngleSource::EncoderLog {
             let (t, alpha) = read_encoder_log(Path::new(&c.encoder_log))?;
             (Some(AlphaSource::Samples { t, alpha }), false)
-        } else if c.ticks_per_rev.is_some() {
+        } else if stage.source == AngleSource::EncoderBlock {
             (
                 Some(AlphaSource::Samples {
                     t: Vec::new(),
@@ -87,7 +87,9 @@ impl DeskewStream {
                 }
                 let tpr = c.ticks_per_rev.expect("encoder block source");
                 t.push(s.time_s);
-                alpha.push(c.sign as f64 * (ticks - c.zero_ticks) as f64 * 360.0 / tpr);
+                alpha.push(
+                    c.sign as f64 * (ticks - c.zero_ticks.unwrap_or_default()) as f64 * 360.0 / tpr,
+                );
             } else if self.source.is_none() {
                 if let Some(rate) = c.rate_deg_s {
                     self.source = Some(AlphaSource::Rate {
@@ -199,10 +201,14 @@ impl StreamingStage for DeskewStream {
         let table = input.scans_opt();
         // The batch stage's checks and source, from the whole input.
         let (times, _) = stage.columns(cloud)?;
-        let (source, source_name) = stage.alpha_source(times, table.map(|t| t.as_ref()))?;
+        let (source, source_name, warnings) =
+            stage.alpha_source(times, table.map(|t| t.as_ref()))?;
         stage.check_beam_angles(cloud)?;
-        let output = |out: PointCloud, summary| {
+        // As the batch stage: the checks' warnings are the stage's warnings.
+        let output = |out: PointCloud, summary: serde_json::Value| {
+            let warnings = serde_json::from_value(summary["warnings"].clone()).unwrap_or_default();
             let mut o = Output::cloud(out).with_summary(summary);
+            o.warnings = warnings;
             o.scans = table.map(Arc::clone);
             o
         };
@@ -217,8 +223,14 @@ impl StreamingStage for DeskewStream {
             .all(|(scans, run)| scan_rows(cloud, scans.clone()) == run.rows);
         if !guessed || !aligned || *upstream == Revised::All {
             let all = stage.deskew_rows(cloud, 0, &source);
-            let (out, summary) =
-                stage.assemble(cloud, table.map(|t| &**t), &source, &source_name, vec![all])?;
+            let (out, summary) = stage.assemble(
+                cloud,
+                table.map(|t| &**t),
+                &source,
+                &source_name,
+                warnings.clone(),
+                vec![all],
+            )?;
             return Ok(Finished {
                 output: output(out, summary),
                 revised: Revised::All,
@@ -241,8 +253,14 @@ impl StreamingStage for DeskewStream {
             let rows = cloud_rows(cloud, done..cloud.len());
             runs.push(stage.deskew_rows(&rows, done, &source));
         }
-        let (out, summary) =
-            stage.assemble(cloud, table.map(|t| &**t), &source, &source_name, runs)?;
+        let (out, summary) = stage.assemble(
+            cloud,
+            table.map(|t| &**t),
+            &source,
+            &source_name,
+            warnings,
+            runs,
+        )?;
         Ok(Finished {
             output: output(out, summary),
             revised: if revised.is_empty() {
