@@ -267,6 +267,33 @@ where
         data: meta.to_string().into_bytes(),
     });
     let header = builder.into_header().map_err(err)?;
+    // The las writer closes itself when dropped and panics if that fails; past the sink (see
+    // `Latch`) only these two checks of the data can make it fail, so they come first.
+    if let Some((lo, hi)) = cloud.bounds() {
+        let reach = i32::MAX as f64 * SCALE_M;
+        for (axis, lo, hi, c) in [
+            ("x", lo.x, hi.x, centre.x),
+            ("y", lo.y, hi.y, centre.y),
+            ("z", lo.z, hi.z, centre.z),
+        ] {
+            if lo - c.round() < -reach || hi - c.round() > reach {
+                return Err(format!(
+                    "{axis} spans {lo:.1} .. {hi:.1} m: LAS at 0.1 mm reaches only {reach:.0} m from the file's centre; crop the cloud"
+                ));
+            }
+        }
+    }
+    if let Some(labels) = &cloud.label {
+        let valid: Vec<bool> = (0..=255u8)
+            .map(|l| las::point::Classification::new(l).is_ok())
+            .collect();
+        if let Some(i) = labels.iter().position(|&l| !valid[l as usize]) {
+            return Err(format!(
+                "point {i}: label {} is not a LAS classification",
+                labels[i]
+            ));
+        }
+    }
 
     // Extra bytes of every point, built in parallel (the LAS writer itself is sequential).
     let extra_bytes: Vec<u8> = (0..cloud.len())
@@ -333,12 +360,16 @@ where
     Ok(())
 }
 
-/// A sink that keeps its first I/O error and, after it, accepts and drops everything. The
-/// `las` writer closes itself when dropped and panics if that fails: behind a latch that
+/// A sink that keeps its first I/O error and, after it, accepts and drops everything, as if
+/// it were written (positions and seeks stay consistent, so the writer's arithmetic holds).
+/// The `las` writer closes itself when dropped and panics if that fails: behind a latch that
 /// close cannot fail, and [`write_las_to`] reports the first error instead.
 struct Latch<W> {
     inner: W,
     error: Arc<Mutex<Option<String>>>,
+    /// Where the writer believes it is, and the end of what it believes it wrote.
+    pos: u64,
+    end: u64,
 }
 
 impl<W> Latch<W> {
@@ -346,14 +377,9 @@ impl<W> Latch<W> {
         Latch {
             inner,
             error: Arc::default(),
+            pos: 0,
+            end: 0,
         }
-    }
-    fn check<T>(&mut self, fallback: T, r: std::io::Result<T>) -> std::io::Result<T> {
-        let mut error = self.error.lock().unwrap_or_else(|p| p.into_inner());
-        if error.is_some() {
-            return Ok(fallback);
-        }
-        r.inspect_err(|e| *error = Some(e.to_string()))
     }
     fn failed(&self) -> bool {
         self.error
@@ -361,32 +387,47 @@ impl<W> Latch<W> {
             .unwrap_or_else(|p| p.into_inner())
             .is_some()
     }
+    fn keep(&self, e: &std::io::Error) {
+        *self.error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.to_string());
+    }
+    fn advance(&mut self, n: usize) {
+        self.pos += n as u64;
+        self.end = self.end.max(self.pos);
+    }
 }
 
 impl<W: Write> Write for Latch<W> {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         if self.failed() {
+            self.advance(buf.len());
             return Ok(buf.len());
         }
-        let r = self.inner.write(buf);
-        self.check(buf.len(), r)
+        let n = self.inner.write(buf).inspect_err(|e| self.keep(e))?;
+        self.advance(n);
+        Ok(n)
     }
     fn flush(&mut self) -> std::io::Result<()> {
         if self.failed() {
             return Ok(());
         }
-        let r = self.inner.flush();
-        self.check((), r)
+        self.inner.flush().inspect_err(|e| self.keep(e))
     }
 }
 
 impl<W: Seek> Seek for Latch<W> {
-    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
-        if self.failed() {
-            return Ok(0);
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        if !self.failed() {
+            self.pos = self.inner.seek(to).inspect_err(|e| self.keep(e))?;
+            self.end = self.end.max(self.pos);
+            return Ok(self.pos);
         }
-        let r = self.inner.seek(pos);
-        self.check(0, r)
+        let base = match to {
+            SeekFrom::Start(p) => p as i64,
+            SeekFrom::Current(d) => self.pos as i64 + d,
+            SeekFrom::End(d) => self.end as i64 + d,
+        };
+        self.pos = base.max(0) as u64;
+        Ok(self.pos)
     }
 }
 
@@ -542,4 +583,76 @@ pub fn read_las(path: &Path) -> Result<PointCloud, StageError> {
         .check_lengths()
         .map_err(|e| StageError::file(path, e))?;
     Ok(cloud)
+}
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Cursor;
+
+    /// A disk that fills up after `room` bytes: every later write fails with ENOSPC.
+    struct FullDisk {
+        data: Cursor<Vec<u8>>,
+        room: usize,
+    }
+
+    impl Write for FullDisk {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            let end = self.data.position() as usize + buf.len();
+            if end > self.room {
+                return Err(std::io::Error::from_raw_os_error(28)); // ENOSPC
+            }
+            self.data.write(buf)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Seek for FullDisk {
+        fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+            self.data.seek(pos)
+        }
+    }
+
+    fn cloud(n: usize) -> PointCloud {
+        let mut c = PointCloud::from_xyz(
+            Frame::World,
+            (0..n).map(|i| i as f32 * 0.01).collect(),
+            (0..n).map(|i| (i % 7) as f32).collect(),
+            vec![1.0; n],
+        );
+        c.scan_index = Some((0..n as u32).collect::<Vec<_>>().into());
+        c
+    }
+
+    #[test]
+    fn a_full_disk_is_an_error_at_every_point_of_the_file_never_a_panic() {
+        let cloud = cloud(50_000);
+        for compress in [false, true] {
+            let roomy = FullDisk {
+                data: Cursor::new(vec![]),
+                room: usize::MAX,
+            };
+            write_las_to(roomy, &cloud, compress).unwrap();
+            // In the header, in the VLRs, among the points, in the LAZ chunk table / close.
+            for room in [0, 100, 375, 1000, 70_000, 400_000, 1_400_000] {
+                let sink = FullDisk {
+                    data: Cursor::new(vec![]),
+                    room,
+                };
+                let result = std::panic::catch_unwind(|| write_las_to(sink, &cloud, compress));
+                let result =
+                    result.unwrap_or_else(|_| panic!("panicked at room {room} (laz {compress})"));
+                if let Err(e) = result {
+                    assert!(e.contains("No space left"), "room {room}: {e}");
+                }
+            }
+            // Far too little room always fails.
+            let sink = FullDisk {
+                data: Cursor::new(vec![]),
+                room: 1000,
+            };
+            assert!(write_las_to(sink, &cloud, compress).is_err());
+        }
+    }
 }

@@ -25,6 +25,7 @@ pub mod input;
 pub mod labels;
 pub mod las;
 pub mod measurement;
+pub mod parallel;
 pub mod plan;
 pub mod plugin_host;
 pub mod registry;

@@ -1531,4 +1531,84 @@ mod tests {
             "{e}"
         );
     }
+
+    fn decode_file(path: &std::path::Path, on_error: &str) -> Result<Output, StageError> {
+        let mut c = config(path.to_str().unwrap());
+        c.on_error = serde_json::from_value(json!(on_error)).unwrap();
+        c.max_drop_fraction = 0.5;
+        DecodeSick::new(c, &BuildContext::default())?.run(&Input::default(), &RunContext::default())
+    }
+
+    #[test]
+    fn a_capture_that_repeats_itself_is_a_warning() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = capture_file(dir.path());
+        let once = decode_file(&p, "fail").unwrap();
+        assert!(once.warnings.is_empty(), "{:?}", once.warnings);
+        // A second recording of the same time span joined on (other counters, so no
+        // retransmission that the decoder would drop).
+        let mut bytes = std::fs::read(&p).unwrap();
+        for k in [0u16, 1] {
+            let mut s = ScanData::lms1xx_template();
+            s.scan_counter = 500 + k;
+            s.telegram_counter = 500 + k;
+            s.time_since_startup_us = 1_000_000 + 20_000 * k as u32;
+            s.channels_16bit = vec![Channel::new("DIST1", -450000, 5000, vec![1500, 2500])];
+            encode_scan_into(&s, Dialect::ColaB, &mut bytes).unwrap();
+        }
+        let twice = dir.path().join("twice.cola");
+        std::fs::write(&twice, bytes).unwrap();
+        let out = decode_file(&twice, "fail").unwrap();
+        assert!(
+            out.warnings
+                .iter()
+                .any(|w| w.contains("go back 1 time") && w.contains("telegram 3")),
+            "{:?}",
+            out.warnings
+        );
+    }
+
+    #[test]
+    fn a_capture_cut_short_under_skip_is_a_warning() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = capture_file(dir.path());
+        let bytes = std::fs::read(&p).unwrap();
+        let cut = dir.path().join("cut.cola");
+        std::fs::write(&cut, &bytes[..bytes.len() - 40]).unwrap();
+        assert!(
+            decode_file(&cut, "fail").is_err(),
+            "fail refuses the cut telegram"
+        );
+        let out = decode_file(&cut, "skip").unwrap();
+        assert!(
+            out.warnings
+                .iter()
+                .any(|w| w.contains("on_error: skip") && w.contains("cut short")),
+            "{:?}",
+            out.warnings
+        );
+    }
+
+    #[test]
+    fn a_non_regular_capture_is_refused_without_blocking() {
+        let e = decode_file(std::path::Path::new("/dev/zero"), "fail")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/dev/zero") && e.contains("character device"),
+            "{e}"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("fifo.cola");
+        if std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .is_ok_and(|s| s.success())
+        {
+            let e = decode_file(&fifo, "fail").unwrap_err().to_string();
+            assert!(e.contains("FIFO"), "{e}");
+        } else {
+            eprintln!("SKIPPED the FIFO case: mkfifo is not available");
+        }
+    }
 }

@@ -465,7 +465,7 @@ impl Deskew {
                 });
             if lo >= -std::f64::consts::TAU - 1e-9
                 && hi <= std::f64::consts::TAU + 1e-9
-                && hi - lo > 0.5
+                && hi - lo > 0.1
             {
                 warnings.push(format!(
                     "encoder log {}: every angle lies within +-2 pi ({lo:.3} .. {hi:.3}) yet it moves by {:.3}: are they radians? alpha_deg must be degrees",
@@ -1369,5 +1369,177 @@ mod tests {
             .unwrap()
             .to_string()
             .contains("header"));
+    }
+
+    /// An encoder log of the test sweep's platform (rate deg/s from alpha0), every 10 ms over
+    /// its whole time line, with `edit` applied to the angles.
+    fn encoder_log(
+        dir: &Path,
+        sw: &Sweep,
+        decoded: &Output,
+        edit: impl Fn(usize, f64) -> f64,
+    ) -> PathBuf {
+        let times = decoded.cloud.as_ref().unwrap().time_s.clone().unwrap();
+        let (t0, t1) = times
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| {
+                (a.min(t), b.max(t))
+            });
+        let mut text = String::from("time_us,alpha_deg\n");
+        let first = (t0 * 1e6) as i64 - 20_000;
+        for (k, us) in (first..(t1 * 1e6) as i64 + 20_000)
+            .step_by(10_000)
+            .enumerate()
+        {
+            let alpha = sw.alpha0 + sw.rate * (us as f64 * 1e-6 - t0);
+            text += &format!("{us},{}\n", edit(k, alpha));
+        }
+        let p = dir.join("encoder.csv");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn an_implausible_encoder_log_is_an_error_or_a_warning_naming_its_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let sw = sweep();
+        let decoded = decode(&sw.write(dir.path(), None));
+        let run = |log: PathBuf, extra: serde_json::Value| {
+            let mut opts =
+                json!({ "angle_source": "encoder_log", "encoder_log": log, "r_m": sw.r });
+            opts.as_object_mut()
+                .unwrap()
+                .extend(extra.as_object().unwrap().clone());
+            deskew(opts, decoded.clone())
+        };
+        // A good log: no warning.
+        let good = run(encoder_log(dir.path(), &sw, &decoded, |_, a| a), json!({})).unwrap();
+        assert!(good.warnings.is_empty(), "{:?}", good.warnings);
+        // One sample 90 deg off: an error at its line (header = line 1, sample k = line k + 2).
+        let spike = encoder_log(dir.path(), &sw, &decoded, |k, a| {
+            if k == 30 {
+                a + 90.0
+            } else {
+                a
+            }
+        });
+        let e = run(spike, json!({})).unwrap_err().to_string();
+        assert!(
+            e.contains("line 32") && e.contains("max_rate_deg_s") && e.contains("spike"),
+            "{e}"
+        );
+        // Wrapped at 360 (the sweep crosses 0 deg when shifted by -alpha0).
+        let wrapped = encoder_log(dir.path(), &sw, &decoded, |_, a| {
+            (a - sw.alpha0 - 1.0).rem_euclid(360.0)
+        });
+        let e = run(wrapped, json!({})).unwrap_err().to_string();
+        assert!(e.contains("wrapped at 360"), "{e}");
+        // Radians: a warning.
+        let radians = encoder_log(dir.path(), &sw, &decoded, |_, a| a.to_radians());
+        let out = run(radians, json!({ "max_drop_share": 1.0 })).unwrap();
+        assert!(
+            out.warnings.iter().any(|w| w.contains("radians")),
+            "{:?}",
+            out.warnings
+        );
+        // A small glitch, under the speed limit: a warning naming where.
+        let glitch = encoder_log(
+            dir.path(),
+            &sw,
+            &decoded,
+            |k, a| if k == 40 { a + 0.3 } else { a },
+        );
+        let out = run(glitch, json!({})).unwrap();
+        assert!(
+            out.warnings
+                .iter()
+                .any(|w| w.contains("line 42") && w.contains("max_rate_change_deg_s")),
+            "{:?}",
+            out.warnings
+        );
+        // The limit is an option: raised, the spike passes (as a glitch warning).
+        let spike = encoder_log(dir.path(), &sw, &decoded, |k, a| {
+            if k == 30 {
+                a + 90.0
+            } else {
+                a
+            }
+        });
+        let out = run(spike, json!({ "max_rate_deg_s": 100000.0 })).unwrap();
+        assert!(!out.warnings.is_empty());
+    }
+
+    #[test]
+    fn beams_outside_the_samples_are_a_warning() {
+        let dir = tempfile::tempdir().unwrap();
+        let sw = sweep();
+        let decoded = decode(&sw.write(dir.path(), None));
+        // The log ends before the sweep does: a few percent of the beams have no angle.
+        let full = encoder_log(dir.path(), &sw, &decoded, |_, a| a);
+        let text = std::fs::read_to_string(&full).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        std::fs::write(&full, lines[..lines.len() - 8].join("\n")).unwrap();
+        let opts = json!({ "angle_source": "encoder_log", "encoder_log": full, "r_m": sw.r, "max_drop_share": 0.5 });
+        let out = deskew(opts, decoded).unwrap();
+        assert!(
+            out.warnings
+                .iter()
+                .any(|w| w.contains("lie outside the encoder_log samples")),
+            "{:?}",
+            out.warnings
+        );
+    }
+
+    #[test]
+    fn the_angle_source_is_an_explicit_choice() {
+        let dir = tempfile::tempdir().unwrap();
+        let sw = sweep();
+        let decoded = decode(&sw.write(dir.path(), Some(3.6e6)));
+        let build = |opts: serde_json::Value| {
+            Deskew::new(
+                serde_json::from_value(opts).unwrap(),
+                &BuildContext::default(),
+            )
+        };
+        let err = |opts| build(opts).err().unwrap().to_string();
+        assert!(err(json!({})).contains("no platform angle source"));
+        assert!(err(json!({ "angle_source": "rate" })).contains("needs `rate_deg_s`"));
+        assert!(
+            err(json!({ "angle_source": "encoder_block", "ticks_per_rev": 3.6e6 }))
+                .contains("zero_ticks")
+        );
+        let both = err(
+            json!({ "angle_source": "rate", "rate_deg_s": 1.0, "ticks_per_rev": 3.6e6, "zero_ticks": 0 }),
+        );
+        assert!(both.contains("`ticks_per_rev` (another source)"), "{both}");
+        assert!(err(json!({ "rate_deg_s": 500.0 })).contains("max_rate_deg_s"));
+        // Under validate a missing source is left to the run (the plan shows it as a warning).
+        let ctx = BuildContext {
+            validate_only: true,
+            ..Default::default()
+        };
+        assert!(Deskew::new(serde_json::from_value(json!({})).unwrap(), &ctx).is_ok());
+        assert_eq!(ctx.deferred.lock().unwrap().len(), 1);
+        // A standing scanner: rate 0, every beam at alpha0.
+        let out = deskew(
+            json!({ "angle_source": "rate", "rate_deg_s": 0.0, "alpha0_deg": 5.0 }),
+            decoded.clone(),
+        )
+        .unwrap();
+        let a = out.cloud.unwrap().alpha_deg.clone().unwrap();
+        assert!(a.iter().all(|&x| x == 5.0));
+        // The encoder block: the last telegram's beams after its stamp are no news.
+        let out = deskew(
+            json!({ "angle_source": "encoder_block", "ticks_per_rev": 3.6e6, "zero_ticks": ENCODER_ZERO, "r_m": sw.r, "max_drop_share": 0.05 }),
+            decoded,
+        )
+        .unwrap();
+        assert!(out.warnings.is_empty(), "{:?}", out.warnings);
+        assert!(
+            out.summary["dropped_after_last_encoder_stamp"]
+                .as_u64()
+                .unwrap()
+                > 0
+        );
     }
 }

@@ -198,13 +198,49 @@ impl Stage for Panics {
     }
 }
 
+/// Passes its cloud through and writes a file of its own through the run's outputs (like
+/// calibrate_321's calibration file).
+#[derive(Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WriteFileConfig {
+    /// The file.
+    pub path: std::path::PathBuf,
+    /// Its content.
+    #[serde(default)]
+    pub text: String,
+}
+pub struct WriteFile(WriteFileConfig);
+impl Stage for WriteFile {
+    type Config = WriteFileConfig;
+    const TYPE: &'static str = "write_file";
+    const SUMMARY: &'static str = "test stage writing a file";
+    fn new(c: WriteFileConfig, _: &BuildContext) -> Result<Self, StageError> {
+        Ok(WriteFile(c))
+    }
+    fn ports(&self) -> Ports {
+        Ports::new(&[(PortType::Cloud, Need::One)], &[PortType::Cloud])
+    }
+    fn output_files(&self) -> Vec<(std::path::PathBuf, String)> {
+        vec![(self.0.path.clone(), "the test file".into())]
+    }
+    fn run(&self, input: &Input, ctx: &RunContext) -> Result<Output, StageError> {
+        ctx.outputs
+            .write_bytes(&self.0.path, self.0.text.as_bytes())?;
+        Ok(Output {
+            cloud: Some(input.cloud()?.clone()),
+            ..Default::default()
+        })
+    }
+}
+
 pub fn registry() -> Registry {
     let mut r = Registry::new();
     r.register::<Make>()
         .register::<Shift>()
         .register::<Merge>()
         .register::<Planes>()
-        .register::<Panics>();
+        .register::<Panics>()
+        .register::<WriteFile>();
     r
 }
 

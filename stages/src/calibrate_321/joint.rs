@@ -24,6 +24,7 @@
 //! The 1-sigma of all parameters is the sandwich `H^-1 (sum e^2 J J^T) H^-1` at the optimum
 //! (robust to noise that varies with range or incidence).
 
+use bedscan_pipeline::parallel::ordered_fold;
 use nalgebra::{DMatrix, Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 
@@ -104,29 +105,34 @@ impl Moments {
     pub fn gather(beams: &Beams, indices: &[u32]) -> Moments {
         let count = indices.len();
         let zero = || (Vector3::zeros(), Vector3::zeros());
-        let (sp, sd) = indices
-            .par_iter()
-            .fold(zero, |(sp, sd), &i| {
+        // Fixed chunks in order (`ordered_fold`): the same sums at any number of threads.
+        let (sp, sd) = ordered_fold(
+            indices,
+            zero,
+            |(sp, sd), &i| {
                 (
                     sp + beams.point(i as usize),
                     sd + beams.direction(i as usize),
                 )
-            })
-            .reduce(zero, |a, b| (a.0 + b.0, a.1 + b.1));
+            },
+            |a, b| (a.0 + b.0, a.1 + b.1),
+        );
         let n = count.max(1) as f64;
         let (mean_p, mean_d) = (sp / n, sd / n);
         let zero3 = || (Matrix3::zeros(), Matrix3::zeros(), Matrix3::zeros());
-        let (s_pp, s_pd, s_dd) = indices
-            .par_iter()
-            .fold(zero3, |acc, &i| {
+        let (s_pp, s_pd, s_dd) = ordered_fold(
+            indices,
+            zero3,
+            |acc, &i| {
                 let p = beams.point(i as usize) - mean_p;
                 let d = beams.direction(i as usize) - mean_d;
                 add_sums(
                     acc,
                     (p * p.transpose(), p * d.transpose(), d * d.transpose()),
                 )
-            })
-            .reduce(zero3, add_sums);
+            },
+            add_sums,
+        );
         Moments {
             mean_p,
             mean_d,
@@ -360,8 +366,10 @@ pub fn fit_in_range(
             .iter()
             .zip(sets)
             .map(|(pa, set)| {
-                set.par_iter()
-                    .fold(RangeSums::zero, |mut acc, &i| {
+                ordered_fold(
+                    set,
+                    RangeSums::zero,
+                    |mut acc, &i| {
                         let i = i as usize;
                         let (p, d) = (beams.point(i), beams.direction(i));
                         let c = pa.plane.normal.dot(&d);
@@ -387,8 +395,9 @@ pub fn fit_in_range(
                         acc.sse_normal += (e * c) * (e * c);
                         acc.count += 1;
                         acc
-                    })
-                    .reduce(RangeSums::zero, RangeSums::add)
+                    },
+                    RangeSums::add,
+                )
             })
             .collect();
         let mut h = DMatrix::<f64>::zeros(np, np);
