@@ -183,7 +183,6 @@ fn main() -> ExitCode {
             });
         }
     }
-    clean_up_on_signals();
     quiet_on_closed_stdout();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -200,6 +199,10 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    // `record` and `emulate` stop cleanly on a signal themselves (they keep what they have).
+    if !matches!(cli.command, Command::Record(_) | Command::Emulate(_)) {
+        clean_up_on_signals();
+    }
     match cli.command.run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {

@@ -48,7 +48,8 @@ fn run_writes_report_and_dump() {
             .unwrap();
     assert_eq!(report["pipeline"], "copy");
     assert_eq!(report["stages"][0]["points_out"], 100);
-    let back = bedscan_pipeline::las::read_las(&dir.path().join("copy.laz")).unwrap();
+    // A relative dump path is inside --out.
+    let back = bedscan_pipeline::las::read_las(&dir.path().join("o/copy.laz")).unwrap();
     assert_eq!(back.range_m.as_deref().unwrap()[99], 3.5);
     assert!(
         stderr.is_empty(),

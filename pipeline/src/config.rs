@@ -479,15 +479,17 @@ fn check_duplicates(
     help: Option<&str>,
     errors: &mut Vec<ConfigError>,
 ) {
-    for (i, (k, _)) in map.iter().enumerate() {
+    // Linear: a pipeline may have many thousands of stages.
+    let mut seen: std::collections::HashMap<Option<String>, &Node> = Default::default();
+    for (k, _) in map {
         let key = k.scalar_text();
-        if let Some(first) = map[..i].iter().find(|(f, _)| f.scalar_text() == key) {
+        if let Some(first) = seen.get(&key).copied() {
             let key = key.unwrap_or_default();
             let mut e = ConfigError::new(
                 &k.mark,
                 format!(
                     "duplicate {what} `{key}` (first at line {})",
-                    first.0.mark.line
+                    first.mark.line
                 ),
             );
             if what == "stage id" {
@@ -495,6 +497,8 @@ fn check_duplicates(
             }
             e.help = help.map(str::to_string);
             errors.push(e);
+        } else {
+            seen.insert(key, k);
         }
     }
 }

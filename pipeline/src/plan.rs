@@ -71,9 +71,15 @@ impl Pipeline {
         let mut graph = DiGraph::new();
         let nodes: Vec<NodeIndex> = (0..self.stages.len()).map(|i| graph.add_node(i)).collect();
         let mut upstream = vec![vec![]; self.stages.len()];
+        // Ids to indices once: the lookups stay linear in the stages (the first of a
+        // duplicated id, as before; duplicates are reported by the loader).
+        let mut index: std::collections::HashMap<&str, usize> = Default::default();
+        for (i, spec) in self.stages.iter().enumerate() {
+            index.entry(spec.id.as_str()).or_insert(i);
+        }
         for (i, spec) in self.stages.iter().enumerate() {
             for (input, mark) in &spec.inputs {
-                match self.stages.iter().position(|s| s.id == *input) {
+                match index.get(input.as_str()).copied() {
                     Some(j) if upstream[i].contains(&j) => errors.push(
                         ConfigError::new(mark, format!("input `{input}` is listed twice"))
                             .stage(&spec.id),

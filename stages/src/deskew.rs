@@ -1328,11 +1328,16 @@ mod tests {
             "{}",
             wall_error(&c, sw.wall_x)
         );
-        // The default 1% limit: one telegram in 60 is more; the error names it.
+        // Those beams do not count against the limit (one telegram in 60 is more than the
+        // default 1%): no fault, no error, no warning.
         let mut strict = opts;
         strict["max_drop_share"] = json!(0.01);
-        let e = deskew(strict, decode(&cap)).err().unwrap().to_string();
-        assert!(e.contains("first affected: telegram 59 (scan 59"), "{e}");
+        let out = deskew(strict, decode(&cap)).unwrap();
+        assert!(out.warnings.is_empty(), "{:?}", out.warnings);
+        assert_eq!(
+            out.summary["dropped_after_last_encoder_stamp"],
+            out.summary["dropped_outside_samples"]
+        );
     }
 
     #[test]
@@ -1530,7 +1535,7 @@ mod tests {
         assert!(a.iter().all(|&x| x == 5.0));
         // The encoder block: the last telegram's beams after its stamp are no news.
         let out = deskew(
-            json!({ "angle_source": "encoder_block", "ticks_per_rev": 3.6e6, "zero_ticks": ENCODER_ZERO, "r_m": sw.r, "max_drop_share": 0.05 }),
+            json!({ "angle_source": "encoder_block", "ticks_per_rev": 3.6e6, "zero_ticks": ENCODER_ZERO, "r_m": sw.r }),
             decoded,
         )
         .unwrap();

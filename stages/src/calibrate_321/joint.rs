@@ -26,7 +26,6 @@
 
 use bedscan_pipeline::parallel::ordered_fold;
 use nalgebra::{DMatrix, Matrix3, SymmetricEigen, Vector3};
-use rayon::prelude::*;
 
 use super::frame::Plane;
 
