@@ -1,6 +1,6 @@
 name: calibrate
 description: >
-  Three-plane "321" calibration (issue 6): decode a calibration sweep of the ground and two
+  Three-plane "321" calibration: decode a calibration sweep of the ground and two
   hung boards, deskew it into frame R (WITHOUT any range-offset correction: the offset is
   estimated here), drop outliers, find the planes, and write the calibration file that every
   truck pipeline's transform stage reads (world_from_rotation, range_offset_m, diagnostics).

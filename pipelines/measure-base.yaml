@@ -1,6 +1,6 @@
 name: measure-base
 description: >
-  Measure a parked truck's bed from one sweep (issue 7): decode the capture, deskew every beam
+  Measure a parked truck's bed from one sweep: decode the capture, deskew every beam
   with its own platform angle and the calibration's range offset, transform into the loading
   frame W, label (inside the bay's parking region) the bed's surfaces and
   measure corners A-D, length, width, height and omega with their 1-sigma. A truck type

@@ -8,7 +8,8 @@
 //! - 1: the run failed (a stage failed, an output could not be written)
 //! - 2: bad command line, or an invalid pipeline file (`validate` errors)
 //! - on SIGINT, SIGTERM or SIGHUP the temporary files of outputs not yet committed are
-//!   removed and the program dies of the signal (status 128 + N in a shell);
+//!   removed and the program dies of the signal (status 128 + N in a shell); `record`,
+//!   `emulate` and `station` stop cleanly instead, and die so on a second signal;
 //! - a closed stdout (`bedscan stages | head -1`) ends the program quietly with 0, like `ls`.
 //!
 //! Commands print with `outln!` / `out!` (not `println!`), which end the program that way.
@@ -83,6 +84,29 @@ fn clean_up_on_signals() {
             std::process::exit(128 + signal);
         }
     });
+}
+
+/// For commands that stop cleanly on a signal (`record`, `emulate`, `station`): the first
+/// SIGINT, SIGTERM or SIGHUP sets the returned flag (the command finishes what it has and
+/// exits); a second one does what [`clean_up_on_signals`] does, for a stop that hangs.
+pub fn stop_on_signals() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>, Failure> {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP])
+        .map_err(|e| Failure::run(format!("cannot install the Ctrl-C handler: {e}")))?;
+    let flag = stop.clone();
+    std::thread::spawn(move || {
+        for signal in signals.forever() {
+            if !flag.swap(true, Ordering::SeqCst) {
+                continue;
+            }
+            bedscan_pipeline::atomic::remove_own_temp_files();
+            let _ = signal_hook::low_level::emulate_default_handler(signal);
+            std::process::exit(128 + signal);
+        }
+    });
+    Ok(stop)
 }
 
 /// A failed command: the message for stderr and the exit code.
@@ -199,8 +223,12 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    // `record` and `emulate` stop cleanly on a signal themselves (they keep what they have).
-    if !matches!(cli.command, Command::Record(_) | Command::Emulate(_)) {
+    // `record`, `emulate` and `station` stop cleanly on a signal themselves
+    // ([`stop_on_signals`]): a recording keeps what it has, the station its archive.
+    if !matches!(
+        cli.command,
+        Command::Record(_) | Command::Emulate(_) | Command::Station(_)
+    ) {
         clean_up_on_signals();
     }
     match cli.command.run() {

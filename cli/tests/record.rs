@@ -59,9 +59,7 @@ fn emulate(capture: &Path, extra: &[&str]) -> (Child, String) {
 
 /// Ctrl-C for a child process.
 fn interrupt(child: &Child) {
-    // SAFETY: kill(2) with a pid this test spawned and has not yet waited for.
-    let r = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
-    assert_eq!(r, 0, "kill: {}", std::io::Error::last_os_error());
+    send(child, libc::SIGINT);
 }
 
 /// The scan telegrams of a stream, each frame's exact bytes.
@@ -76,12 +74,39 @@ fn scan_frames(bytes: &[u8]) -> Vec<Vec<u8>> {
         .collect()
 }
 
+/// bedscan's hidden temporary files in `dir` (`.NAME.bedscan-PID-START.XXXX.tmp`).
 fn leftovers(dir: &Path) -> Vec<String> {
     std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .filter(|n| n.ends_with(".partial"))
+        .filter(|n| n.starts_with('.') && n.contains(".bedscan-") && n.ends_with(".tmp"))
         .collect()
+}
+
+/// Sends `signal` to a child process.
+fn send(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill(2) with a pid this test spawned and has not yet waited for.
+    let r = unsafe { libc::kill(child.id() as libc::pid_t, signal) };
+    assert_eq!(r, 0, "kill: {}", std::io::Error::last_os_error());
+}
+
+/// Starts `bedscan record` into `out` and waits until its temporary file exists.
+fn start_recording(dir: &Path, addr: &str, out: &Path, extra: &[&str]) -> Child {
+    let rec = bedscan()
+        .args(["record", "--scanner", addr, "--out"])
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut waited = 0;
+    while leftovers(dir).is_empty() && waited < 200 {
+        std::thread::sleep(Duration::from_millis(50));
+        waited += 1;
+    }
+    assert!(!leftovers(dir).is_empty(), "the recording did not start");
+    rec
 }
 
 fn inspect(dir: &Path, capture: &Path, encoder: &Path, name: &str) -> bedscan_pipeline::PointCloud {
@@ -169,21 +194,10 @@ fn ctrl_c_ends_a_recording_cleanly_and_keeps_it() {
     let sim = simulate(dir.path(), "cola-b");
     let (mut emu, addr) = emulate(&sim.join("capture.cola"), &["--loop"]);
     let out = dir.path().join("live.cola");
-    let rec = bedscan()
-        .args(["record", "--scanner", &addr, "--out"])
-        .arg(&out)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // Wait until the recording is under way (its hidden file exists and grows).
-    let mut waited = 0;
-    while leftovers(dir.path()).is_empty() && waited < 100 {
-        std::thread::sleep(Duration::from_millis(50));
-        waited += 1;
-    }
+    // SIGHUP (the terminal closed) is a clean stop like Ctrl-C.
+    let rec = start_recording(dir.path(), &addr, &out, &[]);
     std::thread::sleep(Duration::from_millis(400));
-    interrupt(&rec);
+    send(&rec, libc::SIGHUP);
     let run = rec.wait_with_output().unwrap();
     interrupt(&emu);
     emu.wait().unwrap();
@@ -199,6 +213,45 @@ fn ctrl_c_ends_a_recording_cleanly_and_keeps_it() {
     // It unsubscribed: the emulator's answer to `sEN LMDscandata 0` closes the file.
     assert!(capture.stats.telegrams_by_name["sEA LMDscandata"] >= 2);
     assert!(leftovers(dir.path()).is_empty());
+}
+
+#[test]
+fn a_second_ctrl_c_ends_a_hanging_stop_at_once_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = simulate(dir.path(), "cola-b");
+    // The scanner never answers LMCstopmeas: the clean stop waits for it for a minute.
+    let (mut emu, addr) = emulate(
+        &sim.join("capture.cola"),
+        &["--loop", "--ignore", "LMCstopmeas"],
+    );
+    let out = dir.path().join("live.cola");
+    let mut rec = start_recording(dir.path(), &addr, &out, &["--answer-timeout-s", "60"]);
+    std::thread::sleep(Duration::from_millis(300));
+    interrupt(&rec);
+    std::thread::sleep(Duration::from_millis(300));
+    interrupt(&rec);
+    let mut waited = 0;
+    let status = loop {
+        if let Some(status) = rec.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            waited < 200,
+            "record still runs 10 s after the second Ctrl-C"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+        waited += 1;
+    };
+    interrupt(&emu);
+    emu.wait().unwrap();
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(status.signal(), Some(libc::SIGINT), "{status}");
+    assert!(!out.exists());
+    assert!(
+        leftovers(dir.path()).is_empty(),
+        "{:?}",
+        leftovers(dir.path())
+    );
 }
 
 #[test]

@@ -390,19 +390,26 @@ fn figures(report: &Path) -> String {
 fn reports_are_byte_identical_at_one_and_two_threads() {
     let dir = tempfile::tempdir().unwrap();
     // The demo (sped up): calibration and truck run through their pipelines.
-    let run = |threads: &str, out: &str| {
+    // Both into the same --out, so that the paths in the reports are the same too.
+    let run = |threads: &str| {
         let (code, stdout, stderr) = bedscan(
-            &["demo", "--speedup", "4", "--threads", threads, "--out", out],
+            &[
+                "demo",
+                "--speedup",
+                "4",
+                "--threads",
+                threads,
+                "--out",
+                "demo",
+            ],
             dir.path(),
         );
         assert_eq!(code, 0, "{stdout}{stderr}");
+        ["calibration/report.json", "truck/report.json"]
+            .map(|report| figures(&dir.path().join("demo").join(report)))
     };
-    run("1", "one");
-    run("2", "two");
-    for report in ["calibration/report.json", "truck/report.json"] {
-        let one = figures(&dir.path().join("one").join(report));
-        let two = figures(&dir.path().join("two").join(report)).replace("/two/", "/one/");
-        let one = one.replace("/one/", "/one/");
+    let (one, two) = (run("1"), run("2"));
+    for (report, (one, two)) in ["calibration", "truck"].iter().zip(one.iter().zip(&two)) {
         assert!(one == two, "{report} differs between 1 and 2 threads");
     }
 }

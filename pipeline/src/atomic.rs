@@ -209,6 +209,21 @@ impl StagedFile {
         })
     }
 
+    /// An empty staged file, written bit by bit through [`StagedFile::file`] (a recording
+    /// that takes minutes): it has this process's temporary name, so a signal's clean-up or
+    /// a later run removes it like any other. Sync it before [`StagedFile::commit`].
+    pub fn create(path: &Path) -> Result<StagedFile, StageError> {
+        Ok(StagedFile {
+            tmp: create_temp(path)?,
+            target: path.to_path_buf(),
+        })
+    }
+
+    /// The temporary file, for writing.
+    pub fn file(&self) -> &std::fs::File {
+        self.tmp.as_file()
+    }
+
     /// Writes `bytes` as the whole file.
     pub fn bytes(path: &Path, bytes: &[u8]) -> Result<StagedFile, StageError> {
         Self::write(path, |mut file| {

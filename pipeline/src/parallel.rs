@@ -40,8 +40,8 @@ mod tests {
     #[test]
     fn the_sum_is_the_same_at_any_thread_count() {
         // Values of very different size, so that the order of additions shows.
-        let values: Vec<f64> = (0..100_000)
-            .map(|i| ((i * 7919) % 1000) as f64 * 10f64.powi((i % 13) as i32 - 6))
+        let values: Vec<f64> = (0..100_000i32)
+            .map(|i| ((i * 7919) % 1000) as f64 * 10f64.powi(i % 13 - 6))
             .collect();
         let sum_in = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()

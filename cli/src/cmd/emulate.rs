@@ -3,7 +3,7 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -101,11 +101,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         ready_delay: Duration::from_secs_f64(args.ready_delay_s),
         device_name: args.device_name,
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, stop.clone())
-            .map_err(|e| Failure::run(format!("cannot install the Ctrl-C handler: {e}")))?;
-    }
+    let stop = crate::stop_on_signals()?;
     let (scans, dialect, seconds) = (
         recording.scans.len(),
         recording.dialect,

@@ -5,18 +5,19 @@
 //! start-up to the last telegram before the connection closed: the start-up answers keep the
 //! device's identity in the file (the decoder counts and skips them, the emulator replays
 //! them), so `bedscan run` on the file is the same as processing live. It is written to a
-//! hidden temporary file beside FILE and renamed into place at the end; Ctrl-C ends the
-//! recording cleanly (unsubscribe, stop, close) and keeps what was recorded.
+//! hidden temporary file beside FILE and renamed into place at the end; Ctrl-C (or SIGTERM,
+//! SIGHUP) ends the recording cleanly (unsubscribe, stop, close) and keeps what was recorded;
+//! a second one ends it at once and writes nothing (the temporary file removed).
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use bedscan_scanner::{
     Client, ClientOptions, DialectChoice, Login, ReceivedFrame, ScanDataConfig, ScannerError,
 };
+use bedscan_pipeline::atomic::StagedFile;
 use bedscan_sick::Telegram;
 
 use crate::Failure;
@@ -138,18 +139,10 @@ pub fn run(args: Args) -> Result<(), Failure> {
     };
     std::fs::create_dir_all(&dir)
         .map_err(|e| Failure::run(format!("{}: cannot create the directory: {e}", dir.display())))?;
-    let file_name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let temp = tempfile::Builder::new()
-        .prefix(&format!(".{file_name}."))
-        .suffix(".partial")
-        .tempfile_in(&dir)
-        .map_err(|e| Failure::run(format!("{}: cannot create a file there: {e}", dir.display())))?;
-
-    let interrupted = Arc::new(AtomicBool::new(false));
-    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, interrupted.clone())
-            .map_err(|e| Failure::run(format!("cannot install the Ctrl-C handler: {e}")))?;
-    }
+    // Named like every temporary file of bedscan: a second Ctrl-C removes it, and a later
+    // run removes it once this process is dead (SIGKILL, power cut).
+    let temp = StagedFile::create(out).map_err(|e| Failure::run(format!("{e} (directory {})", dir.display())))?;
+    let interrupted = crate::stop_on_signals()?;
 
     let mut options = ClientOptions::new(&args.scanner);
     options.dialect = args.dialect;
@@ -180,7 +173,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
     let device = client.device().clone();
     eprintln!("connected to {} ({:?})", device.label(), device.dialect);
 
-    let mut writer = std::io::BufWriter::new(temp.as_file());
+    let mut writer = std::io::BufWriter::new(temp.file());
     let mut bytes = 0u64;
     let write_err = |e: std::io::Error| Failure::run(format!("{}: cannot write: {e}", out.display()));
     for f in client.startup_frames() {
@@ -298,11 +291,9 @@ pub fn run(args: Args) -> Result<(), Failure> {
     Ok(())
 }
 
-fn commit(temp: tempfile::NamedTempFile, out: &Path) -> Result<(), Failure> {
-    temp.as_file()
+fn commit(temp: StagedFile, out: &Path) -> Result<(), Failure> {
+    temp.file()
         .sync_all()
         .map_err(|e| Failure::run(format!("{}: cannot write: {e}", out.display())))?;
-    temp.persist(out)
-        .map(|_| ())
-        .map_err(|e| Failure::run(format!("{}: cannot rename the recording into place: {}", out.display(), e.error)))
+    temp.commit().map_err(Failure::run)
 }

@@ -52,6 +52,8 @@ pub fn run(args: Args) -> Result<(), Failure> {
         .enable_all()
         .build()
         .map_err(|e| Failure::run(format!("cannot start the async runtime: {e}")))?;
+    // Installed before anything starts: a signal never finds the default action.
+    let stop = crate::stop_on_signals()?;
     let listen = config.listen;
     let link = bedscan_station::tcp::TcpLink::new(&config);
     runtime.block_on(async move {
@@ -89,7 +91,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
         }
         let stopping = station.clone();
         let shutdown = async move {
-            wait_for_signal().await;
+            wait_for_signal(stop).await;
             eprintln!("bedscan station: stopping");
             // Fails a running sweep, joins the worker; ends the event streams.
             let _ = tokio::task::spawn_blocking(move || stopping.shutdown()).await;
@@ -103,18 +105,10 @@ pub fn run(args: Args) -> Result<(), Failure> {
     })
 }
 
-/// Ctrl-C or SIGTERM (what systemd sends).
-async fn wait_for_signal() {
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate => {}
+/// Ctrl-C, SIGTERM (what systemd sends) or SIGHUP; a second one ends the process at once
+/// ([`crate::stop_on_signals`]).
+async fn wait_for_signal(stop: Arc<std::sync::atomic::AtomicBool>) {
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
 }
