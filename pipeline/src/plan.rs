@@ -57,7 +57,13 @@ impl Pipeline {
         let mut built: Vec<Option<(Arc<dyn DynStage>, Ports)>> = vec![];
         for spec in &self.stages {
             built.push(
-                match build_stage(spec, registry, validate_only, pipeline_dir(&self.file), &mut warnings) {
+                match build_stage(
+                    spec,
+                    registry,
+                    validate_only,
+                    pipeline_dir(&self.file),
+                    &mut warnings,
+                ) {
                     Ok(b) => Some(b),
                     Err(e) => {
                         errors.push(e);

@@ -149,8 +149,14 @@ fn truck_sets(t: &Truck) -> Vec<String> {
         format!("capture={}", t.capture.display()),
         format!("calibration={}", t.calibration.display()),
     ];
-    if let Some(e) = &t.encoder {
-        sets.push(format!("encoder={}", e.display()));
+    match &t.encoder {
+        Some(e) => sets.push(format!("encoder={}", e.display())),
+        // The bay scene's telegram encoder block (pipelines/scenes/bay-light-truck.yaml):
+        // measure-base.yaml no longer assumes the simulated bay's encoder.
+        None => {
+            sets.push("ticks_per_rev=144000".into());
+            sets.push("zero_ticks=4294990000".into());
+        }
     }
     sets
 }
