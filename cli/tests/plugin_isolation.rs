@@ -61,7 +61,7 @@ fn an_isolated_segfault_fails_the_run_not_bedscan() {
         assert!(stderr.contains(part), "`{part}` missing from: {stderr}");
     }
     assert!(!dir.path().join("out/report.json").exists());
-    assert!(!dir.path().join("segmented.las").exists());
+    assert!(!dir.path().join("out/segmented.las").exists());
 }
 
 #[test]
@@ -109,7 +109,7 @@ fn an_isolated_plugin_runs_validates_and_reports_its_isolation() {
             .unwrap();
     let text = report.to_string();
     assert!(text.contains(r#""isolation":"process""#), "{text}");
-    let cloud = bedscan_pipeline::las::read_las(&dir.path().join("segmented.las")).unwrap();
+    let cloud = bedscan_pipeline::las::read_las(&dir.path().join("out/segmented.las")).unwrap();
     assert_eq!(
         &*cloud.label.unwrap(),
         &[bedscan_pipeline::labels::OTHER; 500][..]

@@ -50,16 +50,13 @@ impl AngleSource {
     }
 }
 
-/// What to say when no angle source is chosen: the stage's options, and the params the
-/// shipped pipelines map them to (`encoder`, `ticks_per_rev` with `zero_ticks`,
-/// `rate_deg_s`), since a user of those sets params, not options.
+/// What to say when no angle source is chosen. The options are named in backticks so that
+/// the plan's help names the pipeline params that set them (`--set encoder=... (option
+/// `encoder_log`)`, ...), which is what a user of a shipped pipeline gives.
 const NO_ANGLE_SOURCE: &str =
     "no platform angle source: choose `angle_source`: `encoder_log` with \
 `encoder_log` (a CSV time_us,alpha_deg), `encoder_block` with `ticks_per_rev` and `zero_ticks` \
 (the telegrams' encoder block), or `rate` with `rate_deg_s` (0 for a standing scanner); \
-with a shipped pipeline: --set encoder=FILE for an encoder log, \
---set ticks_per_rev=N --set zero_ticks=N for the telegrams' encoder block, \
---set rate_deg_s=R for a constant platform rate (0 for a standing scanner); \
 docs/angle-source.md has an example of each";
 
 #[derive(Clone, Debug, Deserialize, JsonSchema)]

@@ -23,32 +23,43 @@ fn repo() -> PathBuf {
 /// truck pipeline; returns the cloud in W and the `segment` stage's options.
 fn truck_cloud(dir: &Path) -> (Arc<PointCloud>, serde_json::Value) {
     let registry = bedscan_stages::builtin_registry();
+    // Each sweep's encoder block, which the shipped pipelines take as params.
+    let mut encoder = std::collections::HashMap::new();
     for (scene, sub) in [
         ("bay-calibration.yaml", "cal"),
         ("bay-heavy-truck.yaml", "truck"),
     ] {
         let scene = bedscan_sim::Scene::load(&repo().join("pipelines/scenes").join(scene)).unwrap();
-        bedscan_sim::simulate(&scene)
-            .unwrap()
-            .write_dir(&dir.join(sub))
-            .unwrap();
+        let sim = bedscan_sim::simulate(&scene).unwrap();
+        sim.write_dir(&dir.join(sub)).unwrap();
+        let e = &sim.truth.encoder;
+        let block = vec![
+            format!(
+                "ticks_per_rev={}",
+                e.ticks_per_rev.expect("a telegram encoder")
+            ),
+            format!("zero_ticks={}", e.zero_ticks.expect("a telegram encoder")),
+        ];
+        encoder.insert(sub, block);
     }
     let calibration = dir.join("calibration.yaml");
     let capture = |sub: &str| format!("capture={}", dir.join(sub).join("capture.cola").display());
+    let sets = |sub: &str| {
+        let mut sets = vec![
+            capture(sub),
+            format!("calibration={}", calibration.display()),
+        ];
+        sets.extend(encoder[sub].iter().cloned());
+        sets
+    };
     bedscan_pipeline::run_file(
         &repo().join("pipelines/calibrate.yaml"),
         &registry,
-        &[
-            capture("cal"),
-            format!("calibration={}", calibration.display()),
-        ],
+        &sets("cal"),
         Some(&dir.join("cal-out")),
     )
     .unwrap();
-    let sets = [
-        capture("truck"),
-        format!("calibration={}", calibration.display()),
-    ];
+    let sets = sets("truck");
     let truck = repo().join("pipelines/trucks/heavy.yaml");
     let pipeline = bedscan_pipeline::config::Pipeline::load(&truck, &sets).unwrap();
     let options = pipeline.stage("segment").unwrap().options.to_json();

@@ -110,6 +110,11 @@ fn compare_segmenters_runs_both_branches_and_reports_both_measurements() {
 fn a_truck_pipeline_runs_with_the_c_plugin() {
     let dir = tempfile::tempdir().unwrap();
     let (truth, sets) = foam_recording(dir.path());
+    // This pipeline takes the matrix only: it has no `calibration` param to empty.
+    let sets: Vec<String> = sets
+        .into_iter()
+        .filter(|s| !s.starts_with("calibration="))
+        .collect();
     let plugin = bedscan_plugin::testing::build_c_plugin(
         &repo().join("plugins/c-example/box_rule.c"),
         "box_rule",

@@ -288,7 +288,8 @@ mod tests {
 
     fn stream() -> DeskewStream {
         let config =
-            serde_json::from_value(serde_json::json!({ "ticks_per_rev": 3600.0 })).unwrap();
+            serde_json::from_value(serde_json::json!({ "ticks_per_rev": 3600.0, "zero_ticks": 0 }))
+                .unwrap();
         DeskewStream::new(Arc::new(
             Deskew::new(config, &BuildContext::default()).unwrap(),
         ))

@@ -26,6 +26,10 @@ pub struct Bay {
     pub frames: Arc<Vec<Vec<u8>>>,
     pub truth: BedFigures,
     pub calibration: PathBuf,
+    /// The bay's encoder block (ticks per revolution, ticks at alpha = 0): params of the
+    /// bay, which the truck pipelines do not default.
+    pub ticks_per_rev: u32,
+    pub zero_ticks: i64,
 }
 
 /// The bay, simulated once per test binary.
@@ -65,6 +69,8 @@ pub fn bay() -> &'static Bay {
             frames: Arc::new(frames),
             truth: sim.truth.bed.as_ref().unwrap().figures.clone(),
             calibration,
+            ticks_per_rev: sim.truth.encoder.ticks_per_rev.expect("a telegram encoder"),
+            zero_ticks: sim.truth.encoder.zero_ticks.expect("a telegram encoder"),
         }
     })
 }
@@ -74,10 +80,12 @@ pub fn bay() -> &'static Bay {
 pub fn station_file(dir: &Path, sweep: &str, extra: &str) -> PathBuf {
     let root = workspace_root();
     let text = format!(
-        "listen: 127.0.0.1:0\nscanner: {{ address: 127.0.0.1:2111, dialect: cola-a, retry_initial_s: 0.2, retry_max_s: 1, check_interval_s: 0.2 }}\ncalibration: {cal}\ntrucks:\n  light: {root}/pipelines/trucks/light.yaml\n  heavy: {root}/pipelines/trucks/heavy.yaml\nparams:\n  region_min: [-1.0, -0.5, -0.5]\nsweep: {sweep}\narchive: {archive}\n{extra}",
+        "listen: 127.0.0.1:0\nscanner: {{ address: 127.0.0.1:2111, dialect: cola-a, retry_initial_s: 0.2, retry_max_s: 1, check_interval_s: 0.2 }}\ncalibration: {cal}\ntrucks:\n  light: {root}/pipelines/trucks/light.yaml\n  heavy: {root}/pipelines/trucks/heavy.yaml\nparams:\n  region_min: [-1.0, -0.5, -0.5]\n  ticks_per_rev: {ticks}\n  zero_ticks: {zero}\nsweep: {sweep}\narchive: {archive}\n{extra}",
         cal = bay().calibration.display(),
         root = root.display(),
         archive = dir.join("archive").display(),
+        ticks = bay().ticks_per_rev,
+        zero = bay().zero_ticks,
     );
     let path = dir.join("station.yaml");
     std::fs::write(&path, text).unwrap();
