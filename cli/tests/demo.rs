@@ -115,6 +115,31 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
             labels::name(l)
         );
     }
+    // Dust is labelled noise, so the cleaned cloud is the segmented one without it; the
+    // simulator's per-beam truth says which echoes were dust. Almost every noise label is
+    // dust; not every dust echo is caught: one in front of the sky (a neighbouring beam
+    // without echo) or over the bed is not judged (measured here: 210 of 401).
+    let beam_truth = std::fs::read(out.join("sweeps/truck/beam_labels.u8")).unwrap();
+    let counts = &truth["counts"];
+    let per_scan = counts["beams"].as_u64().unwrap() / counts["telegrams"].as_u64().unwrap();
+    let (scan, beam) = (
+        segmented.scan_index.as_ref().unwrap(),
+        segmented.beam_index.as_ref().unwrap(),
+    );
+    let is_dust = |i: usize| {
+        beam_truth[scan[i] as usize * per_scan as usize + beam[i] as usize] == labels::NOISE
+    };
+    let noise: Vec<usize> = (0..segmented.len())
+        .filter(|&i| seg_labels[i] == labels::NOISE)
+        .collect();
+    let dust = (0..segmented.len()).filter(|&i| is_dust(i)).count();
+    let hits = noise.iter().filter(|&&i| is_dust(i)).count();
+    assert!(
+        hits as f64 >= 0.9 * noise.len() as f64 && hits as f64 >= 0.4 * dust as f64,
+        "noise labels: {} points, {hits} of them dust; {dust} dust echoes in the cloud",
+        noise.len()
+    );
+    assert_eq!(cleaned.len(), segmented.len() - noise.len());
     let planes = bedscan_pipeline::las::read_las(&out.join("calibration-planes.las")).unwrap();
     assert!(planes.plane_id.is_some());
 
@@ -123,6 +148,26 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
         let text = std::fs::read_to_string(out.join(name)).unwrap();
         let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(doc.root_element().tag_name().name(), "svg");
+    }
+    // Each picture also as PNG, at the SVG's own size.
+    for name in ["bed-top", "bed-side", "calibration"] {
+        let svg = std::fs::read_to_string(out.join(format!("{name}.svg"))).unwrap();
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        let size = |attr| {
+            doc.root_element()
+                .attribute(attr)
+                .unwrap()
+                .parse::<u32>()
+                .unwrap()
+        };
+        let png = std::fs::read(out.join(format!("{name}.png"))).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{name}.png");
+        let be = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
+        assert_eq!(
+            (be(16), be(20)),
+            (size("width"), size("height")),
+            "{name}.png size"
+        );
     }
     let top = std::fs::read_to_string(out.join("bed-top.svg")).unwrap();
     let length = demo["measurement"]["length_mm"].as_f64().unwrap();

@@ -1,4 +1,5 @@
-# Loading bay with a light truck (bed 4.2 x 2.1 m, boards 0.5 m), parked 1.5 deg off straight.
+# Loading bay with a light truck (bed 4.2 x 2.1 m, boards 0.5 m), parked 0.7 deg off straight
+# (under the light type's 1.0 deg repark threshold: the demo measures it).
 name: bay-light-truck
 description: Loading bay, light truck.
 seed: 102
@@ -34,4 +35,4 @@ objects:
   - type: truck
     kind: light
     centre_m: [3.2, 5.3]  # under the scanner: every inner board face is in view
-    heading_deg: -88.5        # cab toward -y; omega = +1.5 deg
+    heading_deg: -89.3        # cab toward -y; omega = +0.7 deg

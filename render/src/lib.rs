@@ -58,6 +58,63 @@ pub fn write_svg(path: &Path, svg: &str) -> Result<(), StageError> {
     bedscan_pipeline::atomic::write_bytes_atomic(path, svg.as_bytes())
 }
 
+/// The system's fonts for the PNG's labels, loaded once per process: scanning the font
+/// directories costs more than rasterising a picture.
+fn system_fonts() -> std::sync::Arc<resvg::usvg::fontdb::Database> {
+    static FONTS: std::sync::OnceLock<std::sync::Arc<resvg::usvg::fontdb::Database>> =
+        std::sync::OnceLock::new();
+    FONTS
+        .get_or_init(|| {
+            let mut db = resvg::usvg::fontdb::Database::new();
+            db.load_system_fonts();
+            std::sync::Arc::new(db)
+        })
+        .clone()
+}
+
+/// Whether this machine has a font for the PNG's labels ([`svg_to_png`] refuses pictures
+/// with text without one).
+pub fn png_fonts_installed() -> bool {
+    !system_fonts().is_empty()
+}
+
+/// Rasterises one of our SVG pictures at its own size (pure Rust, resvg), so that a user
+/// needs no converter. Text uses the system's fonts (the SVG asks for DejaVu Sans, then any
+/// sans-serif); with no font installed at all the text would be missing, which is an error
+/// here rather than a picture without its labels.
+pub fn svg_to_png(svg: &str) -> Result<Vec<u8>, StageError> {
+    let fonts = system_fonts();
+    if fonts.is_empty() && svg.contains("<text") {
+        return Err(StageError::failed(
+            "no font installed for the PNG's labels (e.g. apt-get install fonts-dejavu-core); the SVG beside it has them",
+        ));
+    }
+    let font_resolver = resvg::usvg::FontdbResolver::new(move || fonts);
+    let resolvers = resvg::usvg::Resolvers {
+        font: &font_resolver,
+        ..Default::default()
+    };
+    let tree = resvg::usvg::Tree::from_str(svg, &resvg::usvg::Options::default(), &resolvers)
+        .map_err(|e| StageError::failed(format!("the SVG does not parse: {e}")))?;
+    let size = tree.size().to_int_size();
+    let mut pixmap = resvg::tiny_skia::Pixmap::new(size.width(), size.height())
+        .ok_or_else(|| StageError::failed("the picture has no area"))?;
+    resvg::render(
+        &tree,
+        resvg::tiny_skia::Transform::identity(),
+        &mut pixmap.as_mut(),
+    );
+    pixmap
+        .encode_png()
+        .map_err(|e| StageError::failed(format!("PNG encoding: {e}")))
+}
+
+/// `svg_to_png`, written atomically.
+pub fn write_png(path: &Path, svg: &str) -> Result<(), StageError> {
+    let png = svg_to_png(svg).map_err(|e| StageError::file(path, e))?;
+    bedscan_pipeline::atomic::write_bytes_atomic(path, &png)
+}
+
 /// Colour of a label (colour-blind-friendly where it matters: floor and the four walls).
 pub fn label_colour(label: u8) -> &'static str {
     match label {
@@ -536,11 +593,13 @@ pub fn bed_side_view(
     let across = |p: Vector3<f64>| -(p - centre).dot(&left);
     let in_side_band = |p: Vector3<f64>| (p - centre).dot(&left).abs() <= half_wid + band;
     let in_rear_band = |p: Vector3<f64>| along(p).abs() <= half_len + band;
-    // The top of what each view shows (99.5 % quantile of z: a dust grain does not
-    // stretch the picture).
+    // The top of what each view shows: the 99.5 % quantile of z over the points not
+    // labelled noise, so that floating dust does not make the picture tall and the bed small.
+    let point_labels = cloud.labels_or_default();
     let top_of = |view: &(dyn Fn(Vector3<f64>) -> bool + Sync)| {
         let z: Vec<f64> = (0..cloud.len())
             .into_par_iter()
+            .filter(|&i| point_labels[i] != labels::NOISE)
             .map(|i| cloud.point(i))
             .filter(|p| view(*p))
             .map(|p| p.z)

@@ -300,3 +300,15 @@ fn pictures_write_atomically() {
         parse(&std::fs::read_to_string(out.join(name)).unwrap());
     }
 }
+
+#[test]
+fn png_is_the_svg_rasterised_at_its_size() {
+    let svg = r##"<svg xmlns="http://www.w3.org/2000/svg" width="40" height="20"><rect x="0" y="0" width="20" height="20" fill="#ff0000"/><rect x="20" y="0" width="20" height="20" fill="#0000ff"/></svg>"##;
+    let png = bedscan_render::svg_to_png(svg).unwrap();
+    let pixmap = resvg::tiny_skia::Pixmap::decode_png(&png).unwrap();
+    assert_eq!((pixmap.width(), pixmap.height()), (40, 20));
+    let at = |x, y| pixmap.pixel(x, y).unwrap();
+    assert_eq!((at(5, 10).red(), at(5, 10).blue()), (255, 0));
+    assert_eq!((at(35, 10).red(), at(35, 10).blue()), (0, 255));
+    assert!(bedscan_render::svg_to_png("<svg").is_err());
+}

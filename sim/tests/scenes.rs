@@ -205,7 +205,7 @@ fn bed_truth_equals_the_geometry() {
         .unwrap()
         .truth;
     let f = truth.bed.unwrap().figures;
-    assert!((f.omega_deg - 1.5).abs() < 1e-9, "{}", f.omega_deg);
+    assert!((f.omega_deg - 0.7).abs() < 1e-9, "{}", f.omega_deg);
     assert!((f.length_mm - 4200.0).abs() < 1e-9 && (f.width_mm - 2100.0).abs() < 1e-9);
     assert!((f.height_mm - 500.0).abs() < 1e-9);
     for p in [f.a_mm, f.b_mm, f.c_mm, f.d_mm] {

@@ -17,6 +17,11 @@
 //!    boards' outer faces are never taken for it), refined by plane fits.
 //! 6. Labels: wall bands, the floor inside the walls, the cab ahead of the front board,
 //!    ground, other; points already labelled noise keep their label.
+//! 7. Dust: a return that is not on the bed and lies `dust_jump_m` nearer than the
+//!    neighbouring beams of its scan on both sides is labelled noise. A dust echo is a lone
+//!    short range among beams that hit a surface; no surface, however steep or far, puts one
+//!    beam in front of both of its neighbours. Only points labelled other or cab are
+//!    relabelled, so the bed's labels (and the measurement) do not depend on it.
 
 use bedscan_pipeline::geom::fit_plane;
 use bedscan_pipeline::labels;
@@ -101,6 +106,11 @@ pub struct SegmentBedConfig {
     /// Thickest front board (metres): points further ahead of its inner face are the cab.
     #[serde(default = "d_board_thickness")]
     pub board_thickness_max_m: f64,
+    /// A return at least this much nearer (metres) than the neighbouring beams of its scan
+    /// on both sides is dust, labelled noise (7) unless it is on the bed. Needs the
+    /// `range_m`, `scan_index` and `beam_index` columns (the deskew output has them). 0: off.
+    #[serde(default = "d_dust_jump")]
+    pub dust_jump_m: f64,
 }
 
 fn d_max_yaw() -> f64 {
@@ -132,6 +142,9 @@ fn d_heading_bin() -> f64 {
 }
 fn d_board_thickness() -> f64 {
     0.15
+}
+fn d_dust_jump() -> f64 {
+    0.3
 }
 
 pub struct SegmentBed {
@@ -238,6 +251,15 @@ impl Stage for SegmentBed {
                 ));
             }
         }
+        if !(config.dust_jump_m.is_finite() && config.dust_jump_m >= 0.0) {
+            return Err(StageError::param(
+                "dust_jump_m",
+                format!(
+                    "must be 0 (off) or a positive number of metres, got {}",
+                    config.dust_jump_m
+                ),
+            ));
+        }
         if config.max_yaw_deg >= 45.0 {
             return Err(StageError::param("max_yaw_deg", "must be under 45 degrees"));
         }
@@ -265,6 +287,36 @@ impl Stage for SegmentBed {
         let (labels, summary) = self.segment(cloud)?;
         Ok(Output::cloud(cloud.with_labels(labels)).with_summary(summary))
     }
+}
+
+/// Per point: a return at least `jump` nearer than both neighbouring beams of its scan (the
+/// points before and after it in the cloud, when they are the same scan's adjacent beams).
+/// Both are needed: beside one neighbour only (a scan's end, a beam without echo), a steep
+/// grazing surface also steps by more than `jump`. `None` without the beam columns or with
+/// `jump` 0.
+fn lone_near_returns(cloud: &bedscan_pipeline::PointCloud, jump: f64) -> Option<Vec<bool>> {
+    let (range, scan, beam) = (
+        cloud.range_m.as_ref()?,
+        cloud.scan_index.as_ref()?,
+        cloud.beam_index.as_ref()?,
+    );
+    if jump == 0.0 {
+        return None;
+    }
+    let n = cloud.len();
+    let jump = jump as f32;
+    let adjacent = |i: usize, j: usize| scan[i] == scan[j] && beam[i].abs_diff(beam[j]) == 1;
+    Some(
+        (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let farther = |j: Option<usize>| {
+                    j.is_some_and(|j| adjacent(i, j) && range[j] - range[i] >= jump)
+                };
+                farther(i.checked_sub(1)) && farther((i + 1 < n).then_some(i + 1))
+            })
+            .collect(),
+    )
 }
 
 /// Index of the largest value (first on ties).
@@ -428,7 +480,7 @@ impl SegmentBed {
 
         // 6. Labels.
         let tol = c.wall_tolerance_m;
-        let out: Vec<u8> = (0..n)
+        let mut out: Vec<u8> = (0..n)
             .into_par_iter()
             .map(|i| {
                 if is_noise(i) {
@@ -480,6 +532,15 @@ impl SegmentBed {
             })
             .collect();
 
+        let dust = lone_near_returns(cloud, c.dust_jump_m);
+        if let Some(dust) = &dust {
+            out.par_iter_mut().zip(dust).for_each(|(l, &d)| {
+                if d && (*l == labels::OTHER || *l == labels::CAB) {
+                    *l = labels::NOISE;
+                }
+            });
+        }
+
         let mut counts = serde_json::Map::new();
         for (code, name) in labels::BED_LABELS {
             let k = out.par_iter().filter(|&&l| l == *code).count();
@@ -498,6 +559,7 @@ impl SegmentBed {
             "interior_uv_m": { "rear": inner[0], "front": inner[1], "right": inner[2], "left": inner[3] },
             "walls_found": SIDES.iter().zip(&walls).map(|(s, w)| (s.name.to_string(), json!(w.is_some()))).collect::<serde_json::Map<_, _>>(),
             "labels": counts,
+            "dust_check": if c.dust_jump_m == 0.0 { "off" } else if dust.is_some() { "done" } else { "skipped: the cloud has no range_m/scan_index/beam_index columns" },
         });
         Ok((out, summary))
     }
@@ -859,6 +921,38 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("empty"), "{err}");
+    }
+
+    #[test]
+    fn a_lone_near_return_among_its_beams_is_dust() {
+        // Two scans of 6 beams on a surface whose range rises steeply (a grazing floor): a dust
+        // echo at 1.2 m between two beams (dust), a near echo at a scan's end (one neighbour:
+        // not judged), an edge (nearer than one neighbour only). Beam 3 of scan 1 has no echo.
+        let ranges = [
+            5.0, 5.4, 1.2, 6.2, 6.6, 7.0, // scan 0: beam 2 is dust
+            1.0, 5.0, 5.1, 3.0, 3.1,
+            3.2, // scan 1: beam 0 is dust (one neighbour); an edge at 3
+        ];
+        let beams: Vec<u16> = vec![0, 1, 2, 3, 4, 5, 0, 1, 2, 4, 5, 6];
+        let scans: Vec<u32> = [0u32; 6].into_iter().chain([1u32; 6]).collect();
+        let mut cloud = PointCloud::from_xyz(
+            bedscan_pipeline::Frame::World,
+            vec![0.0; 12],
+            vec![0.0; 12],
+            vec![0.0; 12],
+        );
+        cloud.range_m = Some(ranges.to_vec().into());
+        cloud.beam_index = Some(beams.into());
+        cloud.scan_index = Some(scans.into());
+        let dust = lone_near_returns(&cloud, 0.3).unwrap();
+        let found: Vec<usize> = (0..12).filter(|&i| dust[i]).collect();
+        assert_eq!(found, vec![2]);
+        assert!(lone_near_returns(&cloud, 0.0).is_none(), "0 turns it off");
+        cloud.beam_index = None;
+        assert!(
+            lone_near_returns(&cloud, 0.3).is_none(),
+            "needs the beam columns"
+        );
     }
 
     #[test]

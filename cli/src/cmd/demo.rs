@@ -198,11 +198,11 @@ pub fn run(args: Args) -> Result<(), Failure> {
         files.push(cleaned_path);
     }
     if let Some(cloud) = &segmented {
-        files.push(picture(
+        files.extend(picture(
             &out.join("bed-top.svg"),
             bedscan_render::bed_top_view(cloud, &measurement, &opts),
         )?);
-        files.push(picture(
+        files.extend(picture(
             &out.join("bed-side.svg"),
             bedscan_render::bed_side_view(cloud, &measurement, &opts),
         )?);
@@ -212,7 +212,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
     if let Some(planes_cloud) = find_output(&cal_run, |o| {
         o.cloud.clone().filter(|c| c.plane_id.is_some())
     }) {
-        files.push(picture(
+        files.extend(picture(
             &out.join("calibration.svg"),
             bedscan_render::calibration_view(&planes_cloud, &calibration, &opts),
         )?);
@@ -369,13 +369,27 @@ fn find_output<T>(
         .find_map(|r| run.outputs.get(&r.id).and_then(|o| get(o)))
 }
 
+/// Writes the picture as SVG and, beside it, as PNG (for viewers without SVG). Without any
+/// font installed the PNG is left out with a warning (its labels would be missing); the SVG
+/// has them.
 fn picture(
     path: &Path,
     svg: Result<String, bedscan_pipeline::StageError>,
-) -> Result<PathBuf, Failure> {
+) -> Result<Vec<PathBuf>, Failure> {
     let svg = svg.map_err(|e| Failure::run(format!("{}: {e}", path.display())))?;
     bedscan_render::write_svg(path, &svg).map_err(Failure::run)?;
-    Ok(path.to_path_buf())
+    let mut files = vec![path.to_path_buf()];
+    if bedscan_render::png_fonts_installed() {
+        let png = path.with_extension("png");
+        bedscan_render::write_png(&png, &svg).map_err(Failure::run)?;
+        files.push(png);
+    } else {
+        eprintln!(
+            "warning: {}: no PNG beside it: no font is installed for its labels (e.g. apt-get install fonts-dejavu-core)",
+            path.display()
+        );
+    }
+    Ok(files)
 }
 
 struct CalibrationCheck {
