@@ -263,10 +263,15 @@ fn bad_scenes_get_errors_that_name_the_place() {
         e.contains("bay.yaml: range.sigma_m") && e.contains("outside"),
         "{e}"
     );
-    // A truck dimension override that does not exist.
+    // A truck dimension override that does not exist (after the truck's heading line,
+    // whatever the heading is).
+    let heading = good
+        .lines()
+        .find(|l| l.trim_start().starts_with("heading_deg:"))
+        .unwrap();
     let text = good.replace(
-        "    heading_deg: -88.5",
-        "    heading_deg: -88.5\n    dims: { board_hieght_m: 0.6 }",
+        heading,
+        &format!("{heading}\n    dims: {{ board_hieght_m: 0.6 }}"),
     );
     let e = Scene::from_yaml_str_named(&text, "bay.yaml")
         .unwrap_err()
@@ -274,8 +279,8 @@ fn bad_scenes_get_errors_that_name_the_place() {
     assert!(e.contains("board_hieght_m"), "{e}");
     // Overrides change only what they name.
     let text = good.replace(
-        "    heading_deg: -88.5",
-        "    heading_deg: -88.5\n    dims: { board_height_m: 0.6 }",
+        heading,
+        &format!("{heading}\n    dims: {{ board_height_m: 0.6 }}"),
     );
     let scene = Scene::from_yaml_str(&text).unwrap();
     let Object::Truck(t) = &scene.objects[1] else {
