@@ -72,12 +72,18 @@ fn isolation(c: &mut Criterion) {
     let dir = tempfile::tempdir().unwrap();
     let (cloud, options) = truck_cloud(dir.path());
     let bands = bedscan_plugin::testing::workspace_cdylib("bedscan_bands").unwrap();
-    let bedscan = bands.parent().unwrap().join("bedscan");
-    assert!(
-        bedscan.is_file(),
-        "{} is missing: cargo build --release -p bedscan",
-        bedscan.display()
-    );
+    // The bench runs from target/release/deps, where cargo may also put the cdylib; the
+    // bedscan binary is in target/release.
+    let dir = bands.parent().unwrap();
+    let bedscan = [dir.join("bedscan"), dir.join("../bedscan")]
+        .into_iter()
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| {
+            panic!(
+                "no bedscan binary in {} or its parent: cargo build --release -p bedscan",
+                dir.display()
+            )
+        });
     isolated::set_worker_command(WorkerCommand {
         program: bedscan,
         args: vec!["__plugin-worker".into()],
