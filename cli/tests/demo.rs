@@ -16,14 +16,66 @@ fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// The README's demo table ("Accuracy"): each figure's error and 1-sigma by name, and the
+/// calibration line's rotation error (deg), origin error (mm) and range offset error (mm).
+struct ReadmeDemo {
+    rows: Vec<(String, f64, f64)>,
+    rotation_error_deg: f64,
+    origin_error_mm: f64,
+    offset_error_mm: f64,
+}
+
+fn readme_demo() -> ReadmeDemo {
+    let readme = std::fs::read_to_string(workspace_root().join("README.md")).unwrap();
+    let block = readme
+        .split("## Accuracy")
+        .nth(1)
+        .and_then(|s| s.split("```text\n").nth(1))
+        .and_then(|s| s.split("```").next())
+        .expect("README: the demo's output under \"## Accuracy\"");
+    let number = |text: &str, before: &str, after: &str| -> f64 {
+        let start = text
+            .find(before)
+            .unwrap_or_else(|| panic!("README demo: no `{before}`"));
+        let rest = &text[start + before.len()..];
+        rest[..rest.find(after).unwrap()].trim().parse().unwrap()
+    };
+    let cal = block.lines().next().unwrap();
+    let offset = number(cal, "range offset ", "±");
+    let true_offset = number(cal, "(true ", "mm)");
+    let mut rows = vec![];
+    for line in block.lines().skip_while(|l| !l.contains("1 sigma")).skip(1) {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        if let [name @ .., _unit, _measured, _true, error, sigma] = &words[..] {
+            rows.push((
+                name.join(" "),
+                error.parse().unwrap(),
+                sigma.parse().unwrap(),
+            ));
+        }
+    }
+    ReadmeDemo {
+        rows,
+        rotation_error_deg: number(cal, "rotation error ", "deg"),
+        origin_error_mm: number(cal, "origin error ", "mm"),
+        offset_error_mm: (offset - true_offset).abs(),
+    }
+}
+
+/// The bound a README figure puts on a test's: twice it, or the last digit it is printed to
+/// when it rounds to (nearly) zero.
+fn twice(readme: f64, last_digit: f64) -> f64 {
+    (2.0 * readme.abs()).max(last_digit)
+}
+
 #[test]
 fn demo_runs_end_to_end_and_agrees_with_truth() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
-    // A coarser sweep (the platform turns 2x faster) keeps the debug-build test quick.
+    // Exactly the README's demo command, so that its table is what is checked.
     let run = Command::new(env!("CARGO_BIN_EXE_bedscan"))
         .current_dir(workspace_root())
-        .args(["demo", "--speedup", "2", "--out"])
+        .args(["demo", "--out"])
         .arg(&out)
         .output()
         .unwrap();
@@ -40,11 +92,14 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
         );
     }
 
-    // The comparison: every figure within its reported 1-sigma times 4, plus 1 mm for the
-    // millimetre quantisation of the simulated ranges; the sigma itself must be sane.
+    // The comparison against the simulator's truth: every figure within twice the error the
+    // README reports for it and within 4 of its reported 1-sigma (which for the corners and
+    // omega includes the calibration's own), the sigma within twice the README's.
+    let readme = readme_demo();
     let demo = read_json(&out.join("demo.json"));
     let rows = demo["rows"].as_array().expect("rows");
     assert_eq!(rows.len(), 7);
+    assert_eq!(readme.rows.len(), 7, "README demo table");
     for row in rows {
         let (name, error, sigma) = (
             row["figure"].as_str().unwrap(),
@@ -52,37 +107,39 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
             row["sigma"].as_f64().unwrap(),
         );
         let unit = row["unit"].as_str().unwrap();
-        let floor = if unit == "deg" { 0.005 } else { 1.0 };
-        // The corners' sigma is conditional on the calibration (W as measured); against the
-        // simulator's true W the calibration's own measured error adds to it: its origin error
-        // plus its rotation error over the corner's distance from o2.
-        let frame = if name.starts_with("A ") {
-            let a = demo["measurement"]["a_mm"].as_array().unwrap();
-            let dist = a
-                .iter()
-                .map(|v| v.as_f64().unwrap().powi(2))
-                .sum::<f64>()
-                .sqrt();
-            let c = &demo["calibration"];
-            c["origin_error_mm"].as_f64().unwrap()
-                + c["rotation_error_deg"].as_f64().unwrap().to_radians() * dist
-        } else if name == "omega" {
-            demo["calibration"]["rotation_error_deg"].as_f64().unwrap()
-        } else {
-            0.0
-        };
+        let last_digit = if unit == "deg" { 0.001 } else { 0.1 };
+        let (_, readme_error, readme_sigma) = readme
+            .rows
+            .iter()
+            .find(|r| r.0 == name)
+            .unwrap_or_else(|| panic!("README demo table has no row {name}"));
         assert!(
-            sigma.is_finite() && sigma > 0.0 && sigma < if unit == "deg" { 0.2 } else { 20.0 },
-            "{name}: sigma {sigma}"
+            sigma > 0.0 && sigma <= twice(*readme_sigma, last_digit),
+            "{name}: sigma {sigma} {unit}, README {readme_sigma}"
         );
         assert!(
-            error.abs() <= 4.0 * sigma + floor + frame,
-            "{name}: error {error} {unit} against 1-sigma {sigma}"
+            error.abs() <= twice(*readme_error, last_digit) && error.abs() <= 4.0 * sigma,
+            "{name}: error {error} {unit} (README {readme_error}), 1-sigma {sigma}"
         );
     }
     let cal = &demo["calibration"];
-    assert!(cal["rotation_error_deg"].as_f64().unwrap() < 0.05, "{cal}");
-    assert!(cal["origin_error_mm"].as_f64().unwrap() < 5.0, "{cal}");
+    let value = |key: &str| cal[key].as_f64().unwrap();
+    assert!(
+        value("rotation_error_deg") <= twice(readme.rotation_error_deg, 0.0001),
+        "{cal} (README {} deg)",
+        readme.rotation_error_deg
+    );
+    assert!(
+        value("origin_error_mm") <= twice(readme.origin_error_mm, 0.01),
+        "{cal} (README {} mm)",
+        readme.origin_error_mm
+    );
+    assert!(
+        (value("range_offset_mm") - value("true_range_bias_mm")).abs()
+            <= twice(readme.offset_error_mm, 0.01),
+        "{cal} (README {} mm off)",
+        readme.offset_error_mm
+    );
     let truth = read_json(&out.join("sweeps/truck/truth.json"));
     assert_eq!(demo["truth"]["length_mm"], truth["bed"]["length_mm"]);
 

@@ -15,12 +15,31 @@ fn repo() -> PathBuf {
 }
 
 fn bedscan(args: &[&str], cwd: &Path) -> (i32, String, String) {
-    let out = bin().args(args).current_dir(cwd).output().unwrap();
+    outcome(bin().args(args).current_dir(cwd))
+}
+
+/// Runs `command` to its end: exit code, stdout, stderr.
+fn outcome(command: &mut Command) -> (i32, String, String) {
+    let out = command.output().unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+/// `bedscan run pipelines/inspect.yaml` on `capture` from a standing scanner (rate 0, as
+/// docs/angle-source.md says for one), in `cwd`; the caller adds `--out` and the rest.
+fn inspect_standing(capture: &Path, cwd: &Path) -> Command {
+    let mut command = bin();
+    command
+        .arg("run")
+        .arg(repo().join("pipelines/inspect.yaml"))
+        .arg("--set")
+        .arg(format!("capture={}", capture.display()))
+        .args(["--set", "angle_source=rate", "--set", "rate_deg_s=0"])
+        .current_dir(cwd);
+    command
 }
 
 /// Waits for a child at most `limit`; kills it (and fails) past that.
@@ -120,20 +139,9 @@ fn sigint_and_sigterm_remove_the_runs_temporary_files() {
         std::fs::create_dir_all(&out).unwrap();
         let stale = out.join(".inspect.las.bedscan-999999999-1.AbC.tmp");
         std::fs::write(&stale, b"left by a killed run").unwrap();
-        let mut child = bin()
-            .args(["run", "pipelines/inspect.yaml", "--set"])
-            .arg(format!("capture={}", cap.display()))
-            .args([
-                "--set",
-                "angle_source=rate",
-                "--set",
-                "rate_deg_s=0",
-                "--set",
-                "out_las=inspect.laz",
-                "--out",
-            ])
+        let mut child = inspect_standing(&cap, &repo())
+            .args(["--set", "out_las=inspect.laz", "--out"])
             .arg(&out)
-            .current_dir(repo())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
@@ -197,21 +205,8 @@ fn oversized_and_non_regular_inputs_are_refused_with_a_clear_error() {
     assert_eq!(code, 2);
     assert!(stderr.contains("character device"), "{stderr}");
     // A capture that never ends, and one that would block forever.
-    let (code, _, stderr) = bedscan(
-        &[
-            "run",
-            &repo().join("pipelines/inspect.yaml").display().to_string(),
-            "--set",
-            "capture=/dev/zero",
-            "--set",
-            "angle_source=rate",
-            "--set",
-            "rate_deg_s=0",
-            "--out",
-            "o",
-        ],
-        dir.path(),
-    );
+    let (code, _, stderr) =
+        outcome(inspect_standing(Path::new("/dev/zero"), dir.path()).args(["--out", "o"]));
     assert_eq!(code, 1, "{stderr}");
     assert!(
         stderr.contains("/dev/zero") && stderr.contains("character device"),
@@ -223,22 +218,8 @@ fn oversized_and_non_regular_inputs_are_refused_with_a_clear_error() {
         .status()
         .is_ok_and(|s| s.success())
     {
-        let mut child = bin()
-            .args([
-                "run",
-                &repo().join("pipelines/inspect.yaml").display().to_string(),
-                "--set",
-            ])
-            .arg(format!("capture={}", fifo.display()))
-            .args([
-                "--set",
-                "angle_source=rate",
-                "--set",
-                "rate_deg_s=0",
-                "--out",
-                "o",
-            ])
-            .current_dir(dir.path())
+        let mut child = inspect_standing(&fifo, dir.path())
+            .args(["--out", "o"])
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
@@ -345,21 +326,7 @@ fn a_missing_angle_source_names_the_params_to_set() {
         assert!(stderr.contains(want), "{want}: {stderr}");
     }
     // A standing scanner, as the docs say: rate 0.
-    let (code, _, stderr) = bedscan(
-        &[
-            "run",
-            &repo().join("pipelines/inspect.yaml").display().to_string(),
-            "--set",
-            &format!("capture={}", cap.display()),
-            "--set",
-            "angle_source=rate",
-            "--set",
-            "rate_deg_s=0",
-            "--out",
-            "o",
-        ],
-        dir.path(),
-    );
+    let (code, _, stderr) = outcome(inspect_standing(&cap, dir.path()).args(["--out", "o"]));
     assert_eq!(code, 0, "{stderr}");
     assert!(
         dir.path().join("o/inspect.las").exists(),

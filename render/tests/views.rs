@@ -269,36 +269,70 @@ fn calibration_view_names_the_planes_by_the_axes_of_w() {
         .contains("frame L"));
 }
 
-/// Writes the pictures of the synthetic scenes when BEDSCAN_RENDER_OUT is set (to look at
-/// them); otherwise only checks they can be written.
+/// `write_svg` replaces a picture atomically: the new picture is a new file renamed over the
+/// old one (a reader holding the old file keeps reading it whole, never a mix), a write that
+/// fails leaves what was there and no temporary file beside it.
 #[test]
 fn pictures_write_atomically() {
+    use std::io::Read;
+    use std::os::unix::fs::MetadataExt;
+
     let dir = tempfile::tempdir().unwrap();
-    let out = std::env::var_os("BEDSCAN_RENDER_OUT")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| dir.path().to_path_buf());
+    let out = dir.path();
     let bed = Bed::new(V3::new(2.0, 1.0, 0.0), 3.0);
     let cloud = bed.cloud(7);
     let opts = RenderOptions::default();
-    bedscan_render::write_svg(
-        &out.join("top.svg"),
-        &bed_top_view(&cloud, &bed.measurement(), &opts).unwrap(),
-    )
-    .unwrap();
-    bedscan_render::write_svg(
-        &out.join("side.svg"),
-        &bed_side_view(&cloud, &bed.measurement(), &opts).unwrap(),
-    )
-    .unwrap();
+    let top = bed_top_view(&cloud, &bed.measurement(), &opts).unwrap();
+    let side = bed_side_view(&cloud, &bed.measurement(), &opts).unwrap();
     let (cal_cloud, cal) = calibration_scene();
-    bedscan_render::write_svg(
-        &out.join("calibration.svg"),
-        &calibration_view(&cal_cloud, &cal, &opts).unwrap(),
-    )
-    .unwrap();
-    for name in ["top.svg", "side.svg", "calibration.svg"] {
-        parse(&std::fs::read_to_string(out.join(name)).unwrap());
+    let calibration = calibration_view(&cal_cloud, &cal, &opts).unwrap();
+    let old = "<svg xmlns=\"http://www.w3.org/2000/svg\"/>";
+    for (name, svg) in [
+        ("top.svg", &top),
+        ("side.svg", &side),
+        ("calibration.svg", &calibration),
+    ] {
+        let path = out.join(name);
+        std::fs::write(&path, old).unwrap();
+        let mut reader = std::fs::File::open(&path).unwrap();
+        let old_inode = std::fs::metadata(&path).unwrap().ino();
+        bedscan_render::write_svg(&path, svg).unwrap();
+        assert_ne!(
+            std::fs::metadata(&path).unwrap().ino(),
+            old_inode,
+            "{name}: written in place, not renamed over the old file"
+        );
+        let mut seen = String::new();
+        reader.read_to_string(&mut seen).unwrap();
+        assert_eq!(
+            seen, old,
+            "{name}: the open old picture changed under its reader"
+        );
+        assert_eq!(&std::fs::read_to_string(&path).unwrap(), svg);
+        parse(svg);
     }
+    // A target that cannot be replaced (a directory of that name): an error naming it, the
+    // directory untouched, no temporary file left.
+    let blocked = out.join("blocked.svg");
+    std::fs::create_dir(&blocked).unwrap();
+    std::fs::write(blocked.join("inside"), "kept").unwrap();
+    let e = bedscan_render::write_svg(&blocked, &top)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("blocked.svg"), "{e}");
+    assert_eq!(
+        std::fs::read_to_string(blocked.join("inside")).unwrap(),
+        "kept"
+    );
+    let mut names: Vec<String> = std::fs::read_dir(out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["blocked.svg", "calibration.svg", "side.svg", "top.svg"]
+    );
 }
 
 #[test]

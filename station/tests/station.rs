@@ -214,14 +214,19 @@ fn failed_with(faults: FakeFaults, sweep: &str, extra: &str) -> bedscan_station:
     assert!(folder.join("FAILED.txt").is_file());
     assert!(!folder.join("report.json").exists());
     *handle.lock().unwrap() = FakeFaults::default();
+    assert_recovers(&station);
+    r
+}
+
+/// The station is still up: its next measurement is done.
+fn assert_recovers(station: &bedscan_station::Station) {
     let next = station.trigger("light").unwrap();
-    let ok = wait_final(&station, next, false);
+    let ok = wait_final(station, next, false);
     assert_eq!(
         ok.status,
         Status::Done,
         "the station did not recover: {ok:#?}"
     );
-    r
 }
 
 #[test]
@@ -399,4 +404,93 @@ fn a_moved_scanner_fails_the_ground_check_and_health_says_recalibrate() {
             .any(|p| p.as_str().unwrap().contains("recalibrate")),
         "{h:#}"
     );
+}
+
+/// A full disk during a measurement fails that measurement with the reason, publishes
+/// nothing and leaves the station up: once there is room again the next one is done.
+///
+/// The disk fills by the process's file-size limit (RLIMIT_FSIZE), which needs no root (a
+/// small tmpfs does): past it every write fails (EFBIG, "File too large") through the same
+/// `io::Error` path a full disk's ENOSPC takes. The limit holds for the whole process, so
+/// the measurement runs in a child of this test binary, the `#[ignore]`d test below.
+#[test]
+fn a_full_disk_fails_the_measurement_and_the_station_stays_up() {
+    let child = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--ignored",
+            "--exact",
+            "full_disk_in_this_process",
+            "--nocapture",
+        ])
+        .env(FULL_DISK_CHILD, "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&child.stderr);
+    assert!(
+        child.status.success() && String::from_utf8_lossy(&child.stdout).contains("1 passed"),
+        "the full-disk measurement: {:?}\n{stderr}",
+        child.status
+    );
+}
+
+const FULL_DISK_CHILD: &str = "BEDSCAN_TEST_FULL_DISK_CHILD";
+
+/// Sets this process's soft file-size limit (bytes).
+fn set_file_size_limit(bytes: libc::rlim_t) {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: plain system calls on a struct this function owns.
+    unsafe {
+        assert_eq!(libc::getrlimit(libc::RLIMIT_FSIZE, &mut limit), 0);
+        limit.rlim_cur = bytes.min(limit.rlim_max);
+        assert_eq!(libc::setrlimit(libc::RLIMIT_FSIZE, &limit), 0);
+    }
+}
+
+#[test]
+#[ignore = "lowers its own process's file-size limit; run by a_full_disk_fails_the_measurement_and_the_station_stays_up"]
+fn full_disk_in_this_process() {
+    assert!(
+        std::env::var_os(FULL_DISK_CHILD).is_some(),
+        "run by a_full_disk_fails_the_measurement_and_the_station_stays_up, in its own process"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let file = station_file(dir.path(), UNTIL_ALPHA, "");
+    let (station, _) = start(&file, FakeFaults::default());
+    // A write past the limit raises SIGXFSZ, which would end the process: ignored, the write
+    // fails with EFBIG instead.
+    // SAFETY: sets a signal's disposition to ignore; no handler runs.
+    unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
+    // Room for the station's small files (records, ids), not for a sweep's capture.
+    let capture_bytes = bay().capture.len() as libc::rlim_t;
+    set_file_size_limit(capture_bytes / 4);
+    let id = station.trigger("light").unwrap();
+    let r = wait_final(&station, id, false);
+    set_file_size_limit(libc::RLIM_INFINITY);
+    assert_eq!(r.status, Status::Failed, "{r:#?}");
+    assert!(
+        r.measurement.is_none(),
+        "a failed measurement publishes no result"
+    );
+    let e = r.error.as_deref().unwrap();
+    assert!(
+        e.contains("File too large") && e.contains(archive::PARTIAL_CAPTURE_FILE),
+        "the error names the file and the reason: {e}"
+    );
+    assert_eq!(r.failure, Some(FailureKind::Archive), "{r:#?}");
+    let folder = dir.path().join(format!("archive/{id:06}"));
+    assert!(folder.join("FAILED.txt").is_file());
+    assert!(!folder.join("report.json").exists());
+    assert!(!folder.join(archive::CAPTURE_FILE).exists());
+    let hidden: Vec<_> = std::fs::read_dir(&folder)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(hidden.is_empty(), "temporary files left: {hidden:?}");
+    // The station is up: with room again the next measurement is done.
+    assert_recovers(&station);
+    println!("full disk: {e}");
 }

@@ -42,7 +42,7 @@ pub struct Args {
     #[arg(long, default_value = "pipelines/trucks/light.yaml")]
     pub truck_pipeline: PathBuf,
     /// Turn the platform this many times faster than the scenes say (the same sweep in
-    /// that many times fewer scans): a coarser, quicker demo. The tests use it.
+    /// that many times fewer scans): a coarser, quicker demo.
     #[arg(long, default_value_t = 1.0)]
     pub speedup: f64,
     /// Override a param of the truck pipeline (`name=value`, as `bedscan run --set`).
