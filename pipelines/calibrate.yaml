@@ -36,11 +36,17 @@ stages:
   # spare boards): RANSAC takes up to max_planes of them and calibrate_321 picks the ground and
   # the two boards by their geometry, naming every plane it rejects and why. When it cannot
   # tell, its error lists the planes; a crop to the target then helps:
-  #   crop: { type: crop, inputs: [deskew], ... }
+  #   crop: { type: crop, inputs: [dust], ... }
   #   sor: { inputs: [crop] }
+  # Dust, rain, insects: a return well in front of both neighbouring beams of its scan. Near
+  # the scanner dust is dense (every beam passes there), so sor keeps it, and each scan's dust
+  # lies in that scan's plane: RANSAC would find slabs of it that cut the boards apart.
+  dust:
+    type: dust_filter
+    inputs: [deskew]
   sor:
     type: sor
-    inputs: [deskew]
+    inputs: [dust]
   planes:
     type: ransac_planes
     inputs: [sor]

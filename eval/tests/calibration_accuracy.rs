@@ -231,3 +231,18 @@ fn a_random_bay_with_clutter_calibrates() {
         assert!(cal.diagnostics["rejected_planes"].as_array().unwrap().len() >= 3);
     }
 }
+
+/// A dusty bay and a noisy scanner: 5 % dust (returns 0.3-3 m from the scanner, where every
+/// beam passes, so it is dense there and each scan's dust lies in that scan's plane) and
+/// 25 mm range noise. calibrate.yaml's dust_filter takes the lone returns before RANSAC
+/// (which found slabs of dust that cut a board apart: "a board is missing"), and the
+/// noise-adaptive bands keep each plane whole: the calibration is within its sigma.
+#[test]
+fn a_dusty_bay_with_a_noisy_scanner_calibrates_within_its_sigma() {
+    let mut scene =
+        bedscan_sim::Scene::load(&repo("pipelines/scenes/bay-calibration.yaml")).unwrap();
+    scene.range.dust_fraction = 0.05;
+    scene.range.sigma_m = 0.025;
+    let (_, errors) = calibrate_scene(&scene);
+    assert_within_sigma("5 % dust, 25 mm noise", &errors);
+}

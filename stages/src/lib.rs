@@ -12,6 +12,7 @@ pub mod calibrate_321;
 pub mod crop;
 pub mod decode_sick;
 pub mod deskew;
+pub mod dust_filter;
 pub mod ground_check;
 pub mod plugin;
 pub mod ransac_planes;
@@ -27,6 +28,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<crop::Crop>();
     registry.register::<decode_sick::DecodeSick>();
     registry.register::<deskew::Deskew>();
+    registry.register::<dust_filter::DustFilter>();
     registry.register::<ground_check::GroundCheck>();
     registry.register::<plugin::PluginStage>();
     registry.register::<ransac_planes::RansacPlanes>();
