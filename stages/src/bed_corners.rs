@@ -24,8 +24,8 @@ use serde::Deserialize;
 use serde_json::json;
 
 use crate::bed_fit::{
-    fit_plane_model, inner_edge, median, top_edge, BoardGeometry, FitModel, RayPlane,
-    StripGeometry, TopEdge,
+    fit_plane_model, inner_edge, jackknife_sigma, median, top_edge, top_edge_height, BoardGeometry,
+    EdgeSigma, FitModel, RayPlane, StripGeometry, TopEdge, JACKKNIFE_BLOCKS,
 };
 use bedscan_pipeline::geom::fit_plane;
 
@@ -648,10 +648,17 @@ impl BedCorners {
         for (k, edge) in [FRONT, REAR, LEFT, RIGHT].into_iter().zip(&edges) {
             wall_heights.insert(
                 SURFACES[k].1.to_string(),
-                json!({"height_mm": edge.height_m * 1000.0, "sigma_mm": edge.sigma_m * 1000.0, "beams": edge.beams}),
+                json!({"height_mm": edge.height_m * 1000.0, "sigma_mm": edge.sigma_m * 1000.0, "beams": edge.beams,
+                    "sigma_parts_mm": {"fit": edge.sigma.fit_m * 1000.0, "jackknife": edge.sigma.jackknife_m * 1000.0,
+                        "face": edge.sigma.face_m * 1000.0, "floor": edge.sigma.floor_m * 1000.0}}),
             );
             heights.push(edge.height_m);
-            height_sigmas.push(edge.sigma_m);
+            // The floor's share is common to the four walls: added once below.
+            height_sigmas.push(
+                (edge.sigma_m.powi(2) - edge.sigma.floor_m.powi(2))
+                    .max(0.0)
+                    .sqrt(),
+            );
         }
         let height = median(&mut heights.clone());
         // Median of four ~ mean of the middle two: sqrt(pi/2)/2 of one wall's sigma, plus the
@@ -731,31 +738,65 @@ impl BedCorners {
     ) -> Result<Vec<TopEdge>, StageError> {
         let planes = &fitted.planes;
         let floor = &planes[FLOOR];
-        let strip_height = |strip: &RayPlane, centroid: &Vector3<f64>| {
-            let on_strip = centroid - strip.normal * strip.distance(centroid);
-            TopEdge {
-                height_m: floor.distance(&on_strip),
+        // A board's height from its top strip alone: the strip plane above the floor at the
+        // strip's centroid; the jackknife refits the strip without each stretch along it.
+        let strip_height = |pts: &[Vector3<f64>], along: &Vector3<f64>| -> Option<TopEdge> {
+            let fit = |pts: &[Vector3<f64>]| {
+                fit_plane_model(pts, model, Vector3::z(), self.config.trim_sigma)
+            };
+            let strip = fit(pts)?;
+            let centroid = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+            let on_strip = centroid - strip.normal * strip.distance(&centroid);
+            let height = |plane: &RayPlane| {
+                // Where the plane lies over the same point of the floor.
+                let moved = on_strip
+                    - floor.normal * plane.distance(&on_strip) / plane.normal.dot(&floor.normal);
+                floor.distance(&moved)
+            };
+            let (lo, hi) = pts
+                .iter()
+                .map(|p| along.dot(p))
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |a, x| {
+                    (a.0.min(x), a.1.max(x))
+                });
+            let block = |p: &Vector3<f64>| {
+                (((along.dot(p) - lo) / (hi - lo).max(1e-9) * JACKKNIFE_BLOCKS as f64) as usize)
+                    .min(JACKKNIFE_BLOCKS - 1)
+            };
+            let leave_out: Vec<f64> = (0..JACKKNIFE_BLOCKS)
+                .filter_map(|i| {
+                    let rest: Vec<Vector3<f64>> =
+                        pts.iter().filter(|p| block(p) != i).copied().collect();
+                    fit(&rest).map(|p| height(&p))
+                })
+                .collect();
+            let sigma = EdgeSigma {
                 // Both planes' uncertainty where the strip is (their offsets alone are at
                 // W's origin, metres away: a tilt's lever arm would count there).
-                // (the floor's own share is added to the median height once).
-                sigma_m: distance_variance(strip, &on_strip).sqrt(),
+                fit_m: distance_variance(&strip, &on_strip).sqrt(),
+                jackknife_m: jackknife_sigma(&leave_out),
+                face_m: 0.0,
+                floor_m: distance_variance(floor, &on_strip).sqrt(),
+            };
+            Some(TopEdge {
+                height_m: height(&strip),
+                sigma_m: sigma.total(),
+                sigma,
                 beams: strip.used,
-            }
+            })
         };
         let [a, b, c, d] = corners(fig);
         [(FRONT, a, d), (REAR, b, c), (LEFT, a, b), (RIGHT, d, c)]
             .par_iter()
             .map(|&(k, p0, p1)| {
-                if let Some((strip, centroid)) = &fitted.strips[k] {
-                    return Ok(strip_height(strip, centroid));
-                }
                 let view = views[k].as_ref().expect("every wall has a view");
-                let from_strip = || {
-                    let pts = view.strip.as_ref()?;
-                    let plane = fit_plane_model(pts, model, Vector3::z(), self.config.trim_sigma)?;
-                    let centroid = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
-                    Some(strip_height(&plane, &centroid))
-                };
+                let along = (p1 - p0).normalize();
+                let from_strip = || strip_height(view.strip.as_ref()?, &along);
+                if fitted.strips[k].is_some() {
+                    return from_strip().ok_or_else(|| {
+                        StageError::failed(format!("{}: its top strip does not define a plane", SURFACES[k].1))
+                    });
+                }
                 // Which beams cross the top edge depends on where they come from: without
                 // the sensor's position only the top strip can give the height.
                 let Some(sensor) = sensor else {
@@ -766,28 +807,59 @@ impl BedCorners {
                         ))
                     });
                 };
-                let along = (p1 - p0).normalize();
                 let (s0, s1) = (along.dot(&p0), along.dot(&p1));
                 // The board's interior part: beams near a corner see two boards.
                 let inset = 0.1 * (s1 - s0);
-                let g = BoardGeometry {
+                let geometry = |face: (Vector3<f64>, f64), floor: (Vector3<f64>, f64)| BoardGeometry {
                     sensor,
-                    face_normal: planes[k].normal,
-                    face_offset: planes[k].offset,
-                    floor_normal: floor.normal,
-                    floor_offset: floor.offset,
+                    face_normal: face.0,
+                    face_offset: face.1,
+                    floor_normal: floor.0,
+                    floor_offset: floor.1,
                     along,
                     span: [s0 + inset, s1 - inset],
                     max_thickness_m: self.config.board_thickness_max_m,
                     sigma_range_m: planes[k].sigma_range_m.max(0.002),
                     top_guess_m: view.top_guess_m,
                 };
-                top_edge(every, &g).or_else(from_strip).ok_or_else(|| {
-                    StageError::failed(format!(
-                        "{}: too few beams reach its top edge to measure the height, and no top strip is seen",
-                        SURFACES[k].1
-                    ))
-                })
+                let (face0, floor0) = ((planes[k].normal, planes[k].offset), (floor.normal, floor.offset));
+                let Some(mut edge) = top_edge(every, &geometry(face0, floor0)) else {
+                    return from_strip().ok_or_else(|| {
+                        StageError::failed(format!(
+                            "{}: too few beams reach its top edge to measure the height, and no top strip is seen",
+                            SURFACES[k].1
+                        ))
+                    });
+                };
+                // The edge is found from where each beam crosses the face plane, and its height
+                // is taken above the floor plane: both planes' uncertainty moves it (a face
+                // seen from above at grazing incidence moves the crossings by several times
+                // its own offset). Their covariances through a numerical Jacobian, one
+                // sigma's step per parameter (the misfit steps where a beam changes side).
+                let height_at = |face, floor| top_edge_height(every, &geometry(face, floor));
+                let through = |plane: &RayPlane, moved: &dyn Fn((Vector3<f64>, f64)) -> Option<f64>| -> f64 {
+                    let jac: Vector3<f64> = Vector3::from_fn(|j, _| {
+                        let step = plane.covariance[(j, j)].max(0.0).sqrt();
+                        if step == 0.0 {
+                            return 0.0;
+                        }
+                        let mut delta = Vector3::zeros();
+                        delta[j] = step;
+                        let plus = moved(plane.perturbed(&delta));
+                        let minus = moved(plane.perturbed(&-delta));
+                        match (plus, minus) {
+                            (Some(p), Some(m)) => (p - m) / (2.0 * step),
+                            _ => 0.0,
+                        }
+                    });
+                    (jac.transpose() * plane.covariance * jac)[(0, 0)].max(0.0)
+                };
+                let face_var = through(&planes[k], &|face| height_at(face, floor0));
+                let floor_var = through(floor, &|floor| height_at(face0, floor));
+                edge.sigma.face_m = face_var.sqrt();
+                edge.sigma.floor_m = floor_var.sqrt();
+                edge.sigma_m = edge.sigma.total();
+                Ok(edge)
             })
             .collect()
     }
@@ -1197,6 +1269,44 @@ mod tests {
             check(&m, &truth(&t), kind);
             assert_eq!(m.repark, t.yaw.to_degrees().abs() > 1.0, "{kind}");
         }
+    }
+
+    /// Each wall's own height and 1-sigma (`quality.wall_heights`) are honest: over scenes
+    /// of both truck types, error / sigma has an RMS near 1 (not above 1.5, not so small that
+    /// the sigma says nothing), and the errors themselves stay within a few millimetres.
+    #[test]
+    fn each_walls_height_sigma_is_honest() {
+        let mut z = vec![];
+        for seed in 0..4u64 {
+            let yaw = [-3.0, 1.5, 4.0, -0.5][seed as usize];
+            let offset = [[0.3, -0.4], [-0.2, 0.6], [0.0, 0.2], [0.4, 0.0]][seed as usize];
+            for (kind, t, sensor) in [
+                ("heavy", heavy(yaw, offset), [3.6, 6.0, 5.5]),
+                ("light", light(yaw, offset), [2.8, 5.3, 4.5]),
+            ] {
+                let cloud = segment(&t, scan(&t, &scan_spec(sensor, 40 + seed)));
+                let m = measure(corners_config(kind, sensor), cloud).unwrap();
+                for wall in ["front wall", "rear wall", "left wall", "right wall"] {
+                    let w = &m.quality["wall_heights"][wall];
+                    let (h, s) = (
+                        w["height_mm"].as_f64().unwrap(),
+                        w["sigma_mm"].as_f64().unwrap(),
+                    );
+                    let error = h - t.board * 1000.0;
+                    assert!(
+                        error.abs() < 5.0,
+                        "{kind} seed {seed} {wall}: {h:.2} mm, sigma {s:.2}"
+                    );
+                    z.push(error / s);
+                }
+            }
+        }
+        let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+        assert!(
+            rms > 0.3 && rms <= 1.5,
+            "error / sigma RMS {rms:.2} over {} walls: {z:.2?}",
+            z.len()
+        );
     }
 
     /// A board right under the sensor (its face seen at grazing incidence, mixed in its

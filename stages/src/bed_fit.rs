@@ -293,13 +293,52 @@ pub fn median(values: &mut [f64]) -> f64 {
     }
 }
 
-/// The top edge of a board: height above the floor and approximate 1-sigma (metres).
+/// The top edge of a board: height above the floor and its 1-sigma (metres).
 #[derive(Clone, Debug)]
 pub struct TopEdge {
     pub height_m: f64,
+    /// All of `sigma`'s parts together.
     pub sigma_m: f64,
-    /// Beams that took part in the fit.
+    pub sigma: EdgeSigma,
+    /// Beams (or strip points) that took part in the fit.
     pub beams: usize,
+}
+
+/// The parts of a board height's 1-sigma (metres), independent and added in quadrature.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct EdgeSigma {
+    /// The fit's own: the posterior spread of the edge given the beams' range noise, or the
+    /// strip plane's covariance at the strip.
+    pub fit_m: f64,
+    /// Delete-one-block jackknife over stretches along the board: how much the height
+    /// depends on which beams happen to cross near the edge, and on misfits the noise model
+    /// does not describe (on the simulator's walls this part is as large as the fit's).
+    pub jackknife_m: f64,
+    /// What the inner face plane's uncertainty moves the height by.
+    pub face_m: f64,
+    /// What the floor plane's uncertainty moves the height by, at this board.
+    pub floor_m: f64,
+}
+
+impl EdgeSigma {
+    pub fn total(&self) -> f64 {
+        (self.fit_m.powi(2) + self.jackknife_m.powi(2) + self.face_m.powi(2) + self.floor_m.powi(2))
+            .sqrt()
+    }
+}
+
+/// Stretches along a board for the heights' jackknife ([`EdgeSigma::jackknife_m`]).
+pub const JACKKNIFE_BLOCKS: usize = 8;
+
+/// The delete-one-block jackknife's standard deviation of the estimates `leave_out` (each
+/// without one block).
+pub fn jackknife_sigma(leave_out: &[f64]) -> f64 {
+    let n = leave_out.len();
+    if n < 2 {
+        return 0.0;
+    }
+    let mean = leave_out.iter().sum::<f64>() / n as f64;
+    ((n - 1) as f64 / n as f64 * leave_out.iter().map(|x| (x - mean).powi(2)).sum::<f64>()).sqrt()
 }
 
 /// What [`top_edge`] needs to know about one board.
@@ -336,11 +375,27 @@ pub struct BoardGeometry {
 /// top (a grid search then a finer one), so every beam counts, dust and all, and nothing
 /// depends on the point density.
 pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
+    search_top_edge(points, g, true)
+}
+
+/// [`top_edge`]'s height alone, without its 1-sigma (which costs nine more searches): for
+/// propagating the planes' uncertainty.
+pub fn top_edge_height(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<f64> {
+    search_top_edge(points, g, false).map(|e| e.height_m)
+}
+
+fn search_top_edge(
+    points: &[Vector3<f64>],
+    g: &BoardGeometry,
+    with_sigma: bool,
+) -> Option<TopEdge> {
     struct Beam {
         range: f64,
         face_range: f64,
         h_face: f64,
         dir: Vector3<f64>,
+        /// Which of [`JACKKNIFE_BLOCKS`] stretches along the board it crosses the face in.
+        block: usize,
     }
     let up_s = g.floor_normal.dot(&g.sensor) - g.floor_offset;
     let beams: Vec<Beam> = points
@@ -357,11 +412,13 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
             let face_range = (g.face_offset - g.face_normal.dot(&g.sensor)) / cos;
             let q = g.sensor + dir * face_range;
             let a = g.along.dot(&q);
+            let share = (a - g.span[0]) / (g.span[1] - g.span[0]);
             (face_range > 0.0 && a >= g.span[0] && a <= g.span[1]).then(|| Beam {
                 range,
                 face_range,
                 h_face: up_s + g.floor_normal.dot(&dir) * face_range,
                 dir,
+                block: ((share * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1),
             })
         })
         .collect();
@@ -381,8 +438,9 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
         .iter()
         .filter(|b| (b.h_face - guess).abs() < 0.25)
         .collect();
-    let cost = |t: f64| -> f64 {
+    let cost_without = |t: f64, skip: Option<usize>| -> f64 {
         near.iter()
+            .filter(|b| Some(b.block) != skip)
             .map(|b| {
                 if b.h_face < t {
                     let r = b.range - b.face_range;
@@ -408,35 +466,78 @@ pub fn top_edge(points: &[Vector3<f64>], g: &BoardGeometry) -> Option<TopEdge> {
             })
             .sum()
     };
-    let search = |lo: f64, hi: f64, step: f64| -> f64 {
-        let n = ((hi - lo) / step).round() as usize;
-        (0..=n)
-            .into_par_iter()
-            .map(|i| lo + i as f64 * step)
-            .map(|t| (cost(t), t))
-            .reduce(
-                || (f64::INFINITY, 0.0),
-                |a, b| if b.0 < a.0 { b } else { a },
-            )
-            .1
+    let cost = |t: f64| cost_without(t, None);
+    let best = |skip: Option<usize>| -> f64 {
+        let search = |lo: f64, hi: f64, step: f64| -> f64 {
+            let n = ((hi - lo) / step).round() as usize;
+            (0..=n)
+                .into_par_iter()
+                .map(|i| lo + i as f64 * step)
+                .map(|t| (cost_without(t, skip), t))
+                .reduce(
+                    || (f64::INFINITY, 0.0),
+                    |a, b| if b.0 < a.0 { b } else { a },
+                )
+                .1
+        };
+        let coarse = search(guess - 0.1, guess + 0.1, 0.004);
+        let medium = search(coarse - 0.005, coarse + 0.005, 0.0005);
+        search(medium - 0.0006, medium + 0.0006, 0.0001)
     };
-    let coarse = search(guess - 0.1, guess + 0.1, 0.004);
-    let medium = search(coarse - 0.005, coarse + 0.005, 0.0005);
-    let t = search(medium - 0.0006, medium + 0.0006, 0.0001);
-    // 1-sigma from the beams that pin the edge: those crossing the face within the noise
-    // footprint of it (a documented approximation, not a full likelihood curvature).
-    let pinning = near
+    let t = best(None);
+    if !with_sigma {
+        return Some(TopEdge {
+            height_m: t,
+            sigma_m: 0.0,
+            sigma: EdgeSigma::default(),
+            beams: near.len(),
+        });
+    }
+    // Delete-one-block jackknife over stretches along the board: how much the edge depends
+    // on which beams happen to cross near it.
+    let leave_out: Vec<f64> = (0..JACKKNIFE_BLOCKS).map(|i| best(Some(i))).collect();
+    // 1-sigma of the fit itself: the spread of the posterior exp(-misfit / 2 sigma^2) over
+    // the edge's height near the least misfit (flat prior). The misfit is truncated and steps
+    // where a beam changes side, so a curvature at the minimum would not do: this integrates
+    // over the steps. The planes' own uncertainty is added by the caller ([`top_edge`] is
+    // re-run on perturbed planes).
+    let c0 = cost(t);
+    let s2 = g.sigma_range_m * g.sigma_range_m;
+    let grid: Vec<(f64, f64)> = (0..=POSTERIOR_STEPS)
+        .into_par_iter()
+        .map(|i| {
+            let x =
+                t - POSTERIOR_HALF_M + i as f64 * (2.0 * POSTERIOR_HALF_M / POSTERIOR_STEPS as f64);
+            (x, (-(cost(x) - c0) / (2.0 * s2)).exp())
+        })
+        .collect();
+    let total: f64 = grid.iter().map(|(_, w)| w).sum();
+    let mean = grid.iter().map(|(x, w)| x * w).sum::<f64>() / total;
+    // (The estimate stays the least misfit: the posterior's mean is as good on the
+    // simulator's walls and moves with the truncation.)
+    let var = grid
         .iter()
-        .filter(|b| (b.h_face - t).abs() < 0.02)
-        .count()
-        .max(1);
-    let spacing = 0.04 / pinning as f64;
+        .map(|(x, w)| (x - mean).powi(2) * w)
+        .sum::<f64>()
+        / total;
+    let sigma = EdgeSigma {
+        // Not below the finest search step.
+        fit_m: var.sqrt().max(0.0001),
+        jackknife_m: jackknife_sigma(&leave_out),
+        ..Default::default()
+    };
     Some(TopEdge {
         height_m: t,
-        sigma_m: spacing.max(0.0005),
+        sigma_m: sigma.total(),
+        sigma,
         beams: near.len(),
     })
 }
+
+/// The posterior of [`top_edge`]'s height is integrated over +- this (metres) around the least
+/// misfit, in this many steps (0.5 mm): far wider than the edge's sigma.
+const POSTERIOR_HALF_M: f64 = 0.04;
+const POSTERIOR_STEPS: usize = 160;
 
 /// What [`inner_edge`] needs to know about a board whose inner face the sensor cannot see.
 pub struct StripGeometry {
