@@ -32,3 +32,8 @@ archive: ../out/station-archive   # one folder per measurement
 # modbus:                         # a Modbus TCP server for the robot's PLC (docs/robot-interface.md)
 #   listen: 0.0.0.0:5020
 #   unit_id: 1
+# opcua:                          # an OPC UA server for the robot's PLC (docs/robot-interface.md)
+#   endpoint: opc.tcp://0.0.0.0:4840
+#   users: { robot: { password_file: /etc/bedscan/opcua-robot.pass } }   # or password_env: NAME
+#   security: [basic256sha256-sign-encrypt]
+#   pki_dir: /var/lib/bedscan/opcua-pki   # own/, private/, trusted/ (allowed clients), rejected/

@@ -17,6 +17,7 @@ use bedscan_pipeline::Registry;
 use serde::Deserialize;
 
 use crate::modbus::{ModbusConfig, ModbusSettings};
+use crate::opcua::{OpcuaConfig, OpcuaSettings};
 
 /// The station file as written.
 #[derive(Clone, Debug, Deserialize)]
@@ -46,6 +47,9 @@ pub struct StationFile {
     /// A Modbus TCP server for the loading robot's PLC (docs/robot-interface.md).
     #[serde(default)]
     pub modbus: Option<ModbusConfig>,
+    /// An OPC UA server for the loading robot's PLC (docs/robot-interface.md).
+    #[serde(default)]
+    pub opcua: Option<OpcuaConfig>,
 }
 
 /// CoLa dialect of the scanner's port.
@@ -187,6 +191,8 @@ pub struct StationConfig {
     pub archive: PathBuf,
     /// The Modbus TCP server, when the file has a `modbus:` block.
     pub modbus: Option<ModbusSettings>,
+    /// The OPC UA server, when the file has an `opcua:` block.
+    pub opcua: Option<OpcuaSettings>,
 }
 
 impl StationConfig {
@@ -408,6 +414,16 @@ impl StationConfig {
                 .ok()
         });
 
+        let opcua = file.opcua.as_ref().and_then(|o| {
+            o.check(&dir)
+                .map_err(|problems| {
+                    for (key, message) in problems {
+                        errors.push(ConfigError::new(&at(&["opcua", &key]), message));
+                    }
+                })
+                .ok()
+        });
+
         if !errors.is_empty() {
             return Err(ConfigErrors(errors));
         }
@@ -426,6 +442,7 @@ impl StationConfig {
             platform_stop,
             archive: resolve(&file.archive),
             modbus,
+            opcua,
         })
     }
 

@@ -43,6 +43,7 @@ pub mod hooks;
 pub mod http;
 pub mod link;
 pub mod modbus;
+pub mod opcua;
 pub mod process;
 pub mod record;
 mod station;

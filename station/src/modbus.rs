@@ -16,7 +16,6 @@ use std::net::SocketAddr;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use bedscan_pipeline::measurement::Measurement;
 use serde::Deserialize;
 use tokio_modbus::prelude::{ExceptionCode, Request, Response, SlaveRequest};
 
@@ -189,7 +188,7 @@ impl Image {
     fn set_result(&mut self, record: Option<&MeasurementRecord>) -> bool {
         let mut block = [0u16; (map::COUNT - map::RESULT_ID) as usize];
         let mut valid = 0;
-        if let Some((id, m)) = record.and_then(|r| Some((r.id, figures(r)?))) {
+        if let Some((id, m)) = record.and_then(|r| Some((r.id, r.figures()?))) {
             valid = 1;
             let mut put = |at: u16, v: i32| {
                 let i = (at - map::RESULT_ID) as usize;
@@ -263,14 +262,6 @@ impl Image {
             _ => 0,
         };
     }
-}
-
-/// The measurement of a done record.
-fn figures(r: &MeasurementRecord) -> Option<Measurement> {
-    if r.status != Status::Done {
-        return None;
-    }
-    serde_json::from_value(r.measurement.clone()?).ok()
 }
 
 /// `v * scale` rounded, saturated to i32 (a non-finite value is 0).

@@ -204,6 +204,14 @@ impl MeasurementRecord {
         self.failure = Some(kind);
         self.error_code = Some(kind.code());
     }
+
+    /// The measurement of a done record, typed (the robot interfaces' figures).
+    pub fn figures(&self) -> Option<bedscan_pipeline::measurement::Measurement> {
+        if self.status != Status::Done {
+            return None;
+        }
+        serde_json::from_value(self.measurement.clone()?).ok()
+    }
 }
 
 /// Seconds since the Unix epoch, now.

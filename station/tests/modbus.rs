@@ -9,7 +9,6 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use bedscan_scanner::{Emulator, EmulatorOptions, Recording};
 use bedscan_station::modbus::{self, map};
 use bedscan_station::tcp::TcpLink;
 use bedscan_station::{ScannerLink, Station, StationConfig, Status};
@@ -40,11 +39,7 @@ impl Drop for Plc {
 fn serve(config: StationConfig, link: Box<dyn ScannerLink>) -> Plc {
     let settings = config.modbus.clone().expect("a modbus block");
     let station = Arc::new(Station::start(config, link).unwrap());
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
+    let runtime = runtime();
     let listener = runtime
         .block_on(tokio::net::TcpListener::bind(settings.listen))
         .unwrap();
@@ -147,18 +142,7 @@ fn assert_figures_match(regs: &[u16], record: &bedscan_station::MeasurementRecor
 #[test]
 fn a_plc_triggers_over_modbus_and_reads_the_figures_of_the_record() {
     let dir = tempfile::tempdir().unwrap();
-    let recording = Arc::new(Recording::from_bytes(&bay().capture, "bay-light-truck").unwrap());
-    let options = EmulatorOptions {
-        speed: 20.0,
-        ..Default::default()
-    };
-    let emulator = Emulator::start(recording, "127.0.0.1:0", options).unwrap();
-    let file = station_file(dir.path(), UNTIL_ALPHA, MODBUS);
-    let text = std::fs::read_to_string(&file)
-        .unwrap()
-        .replace("127.0.0.1:2111", &emulator.addr().to_string());
-    std::fs::write(&file, text).unwrap();
-    let config = StationConfig::load(&file).unwrap();
+    let (_emulator, config) = emulated_bay(dir.path(), MODBUS);
     let link = TcpLink::new(&config);
     let plc = serve(config, Box::new(link));
     let mut ctx = plc.client(7);

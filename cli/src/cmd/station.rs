@@ -71,6 +71,15 @@ pub fn run(args: Args) -> Result<(), Failure> {
             }
             None => None,
         };
+        let opcua = match config.opcua.clone() {
+            Some(o) => {
+                let l = tokio::net::TcpListener::bind(o.listen).await.map_err(|e| {
+                    Failure::run(format!("cannot listen on {}: {e} (`opcua.endpoint:` in {})", o.listen, args.station.display()))
+                })?;
+                Some((o, l))
+            }
+            None => None,
+        };
         let station = Arc::new(Station::start(config, Box::new(link)).map_err(Failure::run)?);
         println!("bedscan station: http://{address}/ (API: /measurements, /health); Ctrl-C stops");
         let (modbus_stop, modbus_stopped) = tokio::sync::oneshot::channel::<()>();
@@ -89,6 +98,23 @@ pub fn run(args: Args) -> Result<(), Failure> {
                 }
             });
         }
+        let (opcua_stop, opcua_stopped) = tokio::sync::oneshot::channel::<()>();
+        if let Some((settings, listener)) = opcua {
+            let settings = settings.bound_to(&listener);
+            println!(
+                "bedscan station: OPC UA on {} ({}; docs/robot-interface.md)",
+                settings.url(),
+                settings.describe()
+            );
+            let served = bedscan_station::opcua::serve(station.clone(), settings, listener, async move {
+                let _ = opcua_stopped.await;
+            });
+            tokio::spawn(async move {
+                if let Err(e) = served.await {
+                    eprintln!("bedscan station: the OPC UA server failed: {e}");
+                }
+            });
+        }
         let stopping = station.clone();
         let shutdown = async move {
             wait_for_signal(stop).await;
@@ -100,6 +126,7 @@ pub fn run(args: Args) -> Result<(), Failure> {
             .await
             .map_err(|e| Failure::run(format!("the HTTP server failed: {e}")))?;
         let _ = modbus_stop.send(());
+        let _ = opcua_stop.send(());
         station.shutdown();
         Ok(())
     })

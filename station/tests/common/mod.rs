@@ -3,6 +3,8 @@
 
 #![allow(dead_code)]
 
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
@@ -316,4 +318,56 @@ pub fn assert_same_measurement(a: &serde_json::Value, b: &serde_json::Value, pat
         }
         _ => assert_eq!(a, b, "{path}"),
     }
+}
+
+/// One HTTP/1.1 request; returns the status and the body.
+pub fn http(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut response = String::new();
+    s.read_to_string(&mut response).unwrap();
+    let status = response[9..12].parse().unwrap();
+    let body = response
+        .split_once("\r\n\r\n")
+        .map_or("", |(_, b)| b)
+        .to_string();
+    (status, body)
+}
+
+pub fn json(text: &str) -> serde_json::Value {
+    serde_json::from_str(text).unwrap_or_else(|e| panic!("{e}: {text}"))
+}
+
+/// A runtime of the test's own for a front-end server (Modbus, OPC UA, HTTP).
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// The bay's sweep served by the scanner emulator (20x speed) on a free port of 127.0.0.1,
+/// and the station config of a station file in `dir` (with `extra`) that records from it.
+pub fn emulated_bay(dir: &Path, extra: &str) -> (bedscan_scanner::Emulator, StationConfig) {
+    let recording = Arc::new(
+        bedscan_scanner::Recording::from_bytes(&bay().capture, "bay-light-truck").unwrap(),
+    );
+    let options = bedscan_scanner::EmulatorOptions {
+        speed: 20.0,
+        ..Default::default()
+    };
+    let emulator = bedscan_scanner::Emulator::start(recording, "127.0.0.1:0", options).unwrap();
+    let file = station_file(dir, UNTIL_ALPHA, extra);
+    let text = std::fs::read_to_string(&file)
+        .unwrap()
+        .replace("127.0.0.1:2111", &emulator.addr().to_string());
+    std::fs::write(&file, text).unwrap();
+    (emulator, StationConfig::load(&file).unwrap())
 }
