@@ -441,3 +441,66 @@ fn anonymous_only_when_enabled_passwords_from_a_file_and_bad_clients_leave_it_up
         .unwrap();
     assert_eq!(text(&plc.read(&again, &[nodes::STATE])[0]), "done");
 }
+
+#[test]
+fn a_reader_polling_during_updates_never_sees_a_mixed_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = station_file(
+        dir.path(),
+        UNTIL_ALPHA,
+        "opcua: { endpoint: \"opc.tcp://127.0.0.1:0\", anonymous: true, security: [none] }\n",
+    );
+    let link = FakeLink::new(FakeFaults::default());
+    let faults = link.faults.clone();
+    let plc = serve(StationConfig::load(&file).unwrap(), Box::new(link));
+    let none = (SecurityPolicy::None, MessageSecurityMode::None);
+    let trigger = plc.connect(none, IdentityToken::Anonymous).unwrap();
+    let reader = plc.connect(none, IdentityToken::Anonymous).unwrap();
+    let names = [
+        nodes::MEASUREMENT_ID,
+        nodes::STATE,
+        nodes::RESULT_VALID,
+        nodes::RESULT_ID,
+        nodes::A,
+        nodes::LENGTH,
+        nodes::OMEGA,
+    ];
+    let mut snapshots = vec![];
+    // Three measurements, the middle one failing (connection lost mid-sweep), read all the
+    // time by a second session.
+    for fail in [false, true, false] {
+        faults.lock().unwrap().close_after = fail.then_some(40);
+        let id = plc.measure(&trigger, "light".into()).unwrap();
+        loop {
+            let v = plc.read(&reader, &names);
+            let last = as_u32(&v[0]) == id && matches!(text(&v[1]).as_str(), "done" | "failed");
+            snapshots.push(v);
+            if last {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    assert!(snapshots.len() > 10, "{} snapshots", snapshots.len());
+    let records: Vec<_> = (1..=3).map(|id| plc.station.get(id).unwrap()).collect();
+    assert_eq!(records[1].status, Status::Failed);
+    let mut valid = 0;
+    for v in &snapshots {
+        let result_id = as_u32(&v[3]);
+        if v[2].value == Some(Variant::Boolean(true)) {
+            // Valid: the figures are those of the measurement it names, the latest, done.
+            valid += 1;
+            assert_eq!(result_id, as_u32(&v[0]));
+            assert_eq!(text(&v[1]), "done");
+            let m = records[result_id as usize - 1].figures().unwrap().figures;
+            assert_eq!(doubles(&v[4]), m.a_mm.to_vec());
+            assert_eq!(doubles(&v[5]), [m.length_mm]);
+            assert_eq!(doubles(&v[6]), [m.omega_deg]);
+        } else {
+            assert_eq!(result_id, 0, "an invalid result is cleared: {v:?}");
+            assert_eq!(doubles(&v[4]), [0.0; 3]);
+            assert_eq!(doubles(&v[5]), [0.0]);
+        }
+    }
+    assert!(valid >= 2, "{valid} valid snapshots");
+}
