@@ -53,8 +53,8 @@ def started(args, expect, log):
 @pytest.fixture(scope="module")
 def station(tmp_path_factory):
     """A simulated light truck served by the emulator, and a station with Modbus TCP, OPC UA
-    (anonymous, no security: the Rust tests cover the secure endpoints) and HTTP on free
-    ports of 127.0.0.1."""
+    (anonymous on both endpoints, user `robot` on the encrypted one) and HTTP on free ports
+    of 127.0.0.1."""
     tmp = tmp_path_factory.mktemp("plc")
     sim = subprocess.run([str(BEDSCAN), "simulate", REPO / "pipelines/scenes/bay-light-truck.yaml",
                           "--out", tmp / "sim"], capture_output=True, text=True, timeout=600)
@@ -85,8 +85,14 @@ params:
 sweep: {{ until_alpha_deg: 89.0, stall_timeout_s: 2.0, max_seconds: 120 }}
 archive: archive
 modbus: {{ listen: "127.0.0.1:0", unit_id: 1 }}
-opcua: {{ endpoint: "opc.tcp://127.0.0.1:0", anonymous: true, security: [none] }}
+opcua:
+  endpoint: opc.tcp://127.0.0.1:0
+  anonymous: true
+  users: {{ robot: {{ password_file: robot.pass }} }}
+  security: [none, basic256sha256-sign-encrypt]
+  trust_client_certs: true
 """)
+    (tmp / "robot.pass").write_text("correct horse\n")
     proc, lines = started(["station", tmp / "station.yaml"],
                           ["bedscan station: http://", "bedscan station: Modbus TCP on ",
                            "bedscan station: OPC UA on "], tmp / "station.log")
@@ -94,7 +100,8 @@ opcua: {{ endpoint: "opc.tcp://127.0.0.1:0", anonymous: true, security: [none] }
         http = lines["bedscan station: http://"].split()[2].rstrip("/")
         modbus = lines["bedscan station: Modbus TCP on "].split()[5]
         opcua = lines["bedscan station: OPC UA on "].split()[5]
-        yield {"http": http, "modbus": modbus, "opcua": opcua, "truth": truth, "log": tmp / "station.log"}
+        yield {"http": http, "modbus": modbus, "opcua": opcua, "truth": truth, "log": tmp / "station.log",
+               "tmp": tmp}
     finally:
         for p in (proc, emulator):
             p.terminate()
@@ -252,6 +259,39 @@ def test_asyncua_calls_measure_and_reads_the_figures_of_the_http_api(station):
     assert units["Length"].DisplayName.Text == "mm"
     assert units["Omega"].DisplayName.Text == "deg" and units["Omega"].UnitId == 17476
     assert health[0] in ("connected", "streaming") and health[1] is True
+
+
+async def opcua_login(url, tmp, password, security):
+    """A session as user `robot`; on `security`, a client certificate made for it."""
+    client = Client(url=url, timeout=30)
+    client.set_user("robot")
+    client.set_password(password)
+    if security:
+        from asyncua.crypto.cert_gen import setup_self_signed_certificate
+        from cryptography.x509.oid import ExtendedKeyUsageOID
+        key, cert = tmp / "plc-key.pem", tmp / "plc-cert.der"
+        uri = "urn:bedscan:test:asyncua-plc"
+        if not cert.exists():
+            await setup_self_signed_certificate(key, cert, uri, "localhost",
+                                                [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": "test PLC"})
+        client.application_uri = uri
+        await client.set_security_string(f"Basic256Sha256,SignAndEncrypt,{cert},{key}")
+    async with client:
+        ns = await client.get_namespace_index(NAMESPACE)
+        return await client.get_node(f"ns={ns};s=Bedscan.State").read_value()
+
+
+def test_asyncua_logs_in_with_the_password_over_the_encrypted_endpoint_only(station):
+    url, tmp = station["opcua"], station["tmp"]
+    assert asyncio.run(opcua_login(url, tmp, "correct horse", True)) in (
+        "none", "recording", "processing", "done", "failed")
+    with pytest.raises(ua.UaStatusCodeError) as wrong:
+        asyncio.run(opcua_login(url, tmp, "wrong", True))
+    assert wrong.value.code == ua.StatusCodes.BadIdentityTokenRejected
+    # The None endpoint offers no user name login: the password never travels in clear.
+    with pytest.raises(ua.UaStatusCodeError) as clear:
+        asyncio.run(opcua_login(url, tmp, "correct horse", False))
+    assert clear.value.code == ua.StatusCodes.BadIdentityTokenRejected
 
 
 def test_broken_clients_leave_the_station_up(station):
