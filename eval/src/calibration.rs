@@ -102,19 +102,25 @@ pub struct CalibrationEvaluation {
 /// nominal period keeps that drift in the other mode.
 fn scene_for(base: &Scene, mode: Mode, seed: u64, bias_m: f64, o: &CalibrationOptions) -> Scene {
     let mut scene = base.clone();
-    let drift = base.sensor.period_us() as f64 * base.sensor.mode.scan_frequency_hz() / 1e6;
     scene.seed = seed;
     scene.sensor.mode = mode;
-    scene.sensor.scan_period_us = if base.sensor.scan_period_us == 0 {
-        0
-    } else {
-        (drift * 1e6 / mode.scan_frequency_hz()).round() as u32
-    };
+    scene.sensor.scan_period_us = period_in_mode(base, mode);
     scene.range.sigma_m = o.sigma_m;
     scene.range.bias_m = bias_m;
     scene.range.bias_slope_m_per_deg = o.bias_slope_m_per_deg;
     scene.range.dust_fraction = o.dust_fraction;
     scene
+}
+
+/// The scan period (us) of `base`'s scanner in `mode`: 0 (nominal) for a nominal scanner, and
+/// for one that runs off its nominal period (the bay's 25 Hz unit is 0.05% slow) that same
+/// drift in `mode`.
+pub(crate) fn period_in_mode(base: &Scene, mode: Mode) -> u32 {
+    if base.sensor.scan_period_us == 0 {
+        return 0;
+    }
+    let drift = base.sensor.period_us() as f64 * base.sensor.mode.scan_frequency_hz() / 1e6;
+    (drift * 1e6 / mode.scan_frequency_hz()).round() as u32
 }
 
 fn run_one(

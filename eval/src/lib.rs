@@ -281,7 +281,10 @@ fn set(v: &mut Value, path: &[&str], value: Value) {
     cur[path[path.len() - 1]] = value;
 }
 
-/// The bundled bay scene with this run's sensor mode, range model and seed.
+/// The bundled bay scene with this run's sensor mode, range model and seed. The scene's own
+/// scanner stays what it is where the run does not set it: its drift off the nominal scan
+/// period (in either mode) and its range error slope (`--scene-set
+/// range.bias_slope_m_per_deg=0` for a scanner without one).
 fn bay_scene(
     dir: &Path,
     file: &str,
@@ -294,16 +297,10 @@ fn bay_scene(
     let mut v: Value = serde_yaml_ng::from_str(&scene.to_yaml_string()).map_err(setup)?;
     set(&mut v, &["seed"], seed.into());
     set(&mut v, &["sensor", "mode"], mode.into());
-    // The bay scenes run a slightly slow 25 Hz unit; keep that 0.05% drift in either mode.
-    let period: u32 = if mode.starts_with("50hz") {
-        20010
-    } else {
-        40020
-    };
+    let period = calibration::period_in_mode(&scene, serde_yaml_ng::from_str(mode).map_err(setup)?);
     set(&mut v, &["sensor", "scan_period_us"], period.into());
     set(&mut v, &["range", "sigma_m"], o.sigma_m.into());
     set(&mut v, &["range", "bias_m"], o.bias_m.into());
-    set(&mut v, &["range", "bias_slope_m_per_deg"], 0.0.into());
     set(&mut v, &["range", "dust_fraction"], o.dust_fraction.into());
     for (path, value) in scene_overrides(&o.scene_sets)? {
         let keys: Vec<&str> = path.split('.').collect();
@@ -690,7 +687,11 @@ fn prepare_scene(
     let cal_file = dir.join("calibration.yaml");
     let calibration_errors = match o.calibration {
         CalibrationSource::Truth => {
-            let cal = Calibration::from_world_from_rotation(from_rows(&truth.world_from_rotation));
+            // The simulator's true frame and range model: what a perfect calibration finds.
+            let mut cal =
+                Calibration::from_world_from_rotation(from_rows(&truth.world_from_rotation));
+            cal.range_offset_m = truth.sensor.range_bias_m;
+            cal.range_offset_slope_m_per_deg = truth.sensor.range_bias_slope_m_per_deg;
             cal.save(&cal_file)
                 .map_err(|e| fail(with_bed(), "calibration", &e))?;
             None

@@ -2,9 +2,11 @@
 //! against the simulator's truth: the frame, the range offset and whether the reported
 //! 1-sigma is honest.
 //!
-//! The long runner (5 seeds x both modes x bias 0 / 20 mm, the paper's lab and the bundled
-//! bay) is `cargo test --release -p bedscan-eval --test calibration_accuracy -- --ignored
-//! --nocapture`, or the same through the CLI: `bedscan evaluate --calibration-accuracy`.
+//! The sweeps behind the README's calibration-accuracy table (5 seeds x both modes x bias
+//! 0 / 20 mm, the paper's lab and the bundled bay) hold every figure of it to twice the
+//! README's; they are `#[ignore]`d in the default suite and run by `.ci/run`
+//! (`cargo test -p bedscan-eval --test calibration_accuracy -- --ignored --nocapture`; the
+//! same sweeps through the CLI: `bedscan evaluate --calibration-accuracy`).
 
 use std::path::{Path, PathBuf};
 
@@ -97,7 +99,7 @@ fn full_sweep(scene: &str, bias_slope_m_per_deg: f64) -> CalibrationEvaluation {
 }
 
 /// The calibration accuracy targets: rotation 0.02 deg, origin 2 mm, range offset 1 mm.
-fn assert_within_limits(e: &CalibrationEvaluation) {
+fn assert_within_targets(e: &CalibrationEvaluation) {
     let s = &e.summary;
     assert!(
         s.worst_rotation_deg <= 0.02 && s.worst_origin_mm <= 2.0 && s.worst_offset_mm <= 1.0,
@@ -105,22 +107,105 @@ fn assert_within_limits(e: &CalibrationEvaluation) {
     );
 }
 
+/// The numbers of one cell of a README table row, in order ("0.0075 deg (z 1.0, rms 0.6)"
+/// gives 0.0075, 1.0, 0.6).
+fn numbers(cell: &str) -> Vec<f64> {
+    cell.split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+        .filter_map(|w| w.trim_matches('.').parse().ok())
+        .collect()
+}
+
+/// The README's calibration-accuracy row whose first cell starts with `scene`: per cell its
+/// numbers (worst rotation, origin, offset each with z and rms; then the reported 1-sigmas).
+fn readme_row(scene: &str) -> Vec<Vec<f64>> {
+    let readme = std::fs::read_to_string(repo("README.md")).unwrap();
+    let row = readme
+        .lines()
+        .find(|l| l.starts_with(&format!("| {scene}")))
+        .unwrap_or_else(|| panic!("README: no calibration-accuracy row `{scene}`"));
+    row.split('|')
+        .map(str::trim)
+        .filter(|c| !c.is_empty())
+        .skip(1)
+        .map(numbers)
+        .collect()
+}
+
+/// Every figure of the README's row for this sweep: each worst error, its z and the RMS of z
+/// within twice the README's, and the largest reported 1-sigma within twice the README's (a
+/// figure printed as 0 bounds at its last printed digit).
+fn assert_as_the_readme_says(scene: &str, e: &CalibrationEvaluation) {
+    let row = readme_row(scene);
+    assert_eq!(row.len(), 4, "README row `{scene}`: {row:?}");
+    let s = &e.summary;
+    let largest = |f: fn(&bedscan_eval::calibration::CalibrationRun) -> f64| {
+        e.runs.iter().map(f).fold(0.0, f64::max)
+    };
+    let measured = [
+        [s.worst_rotation_deg, s.worst_rotation_z, s.rms_rotation_z],
+        [s.worst_origin_mm, s.worst_origin_z, s.rms_origin_z],
+        [s.worst_offset_mm, s.worst_offset_z, s.rms_offset_z],
+        [
+            largest(|r| r.rotation_sigma_deg),
+            largest(|r| r.origin_sigma_mm),
+            largest(|r| r.offset_sigma_mm),
+        ],
+    ];
+    let names = [
+        ["worst rotation deg", "its z", "rotation z rms"],
+        ["worst origin mm", "its z", "origin z rms"],
+        ["worst offset mm", "its z", "offset z rms"],
+        ["rotation sigma deg", "origin sigma mm", "offset sigma mm"],
+    ];
+    for (k, cell) in row.iter().enumerate() {
+        assert!(cell.len() >= 3, "README row `{scene}` cell {k}: {cell:?}");
+        for j in 0..3 {
+            let bound = (2.0 * cell[j]).max(if k == 0 || (k == 3 && j == 0) {
+                0.0001
+            } else {
+                0.01
+            });
+            assert!(
+                measured[k][j] <= bound,
+                "{scene}: {} {} against the README's {} (bound {bound}); {s:?}",
+                names[k][j],
+                measured[k][j],
+                cell[j]
+            );
+        }
+    }
+}
+
+/// The README's calibration-accuracy table, row by row, from the sweeps it names (run by
+/// `.ci/run`: `cargo test -p bedscan-eval --test calibration_accuracy -- --ignored`).
 #[test]
-#[ignore]
-fn paper_lab_meets_the_issue_limits_over_seeds_modes_and_bias() {
+#[ignore = "20 calibration sweeps per scene: run by .ci/run"]
+fn paper_lab_as_the_readme_says() {
     let e = full_sweep("pipelines/scenes/paper-lab-calibration.yaml", 0.0);
     assert_honest(&e);
-    assert_within_limits(&e);
+    assert_within_targets(&e);
+    assert_as_the_readme_says("paper's lab", &e);
+}
+
+#[test]
+#[ignore = "20 calibration sweeps per scene: run by .ci/run"]
+fn bundled_bay_as_the_readme_says() {
+    let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 0.0);
+    assert_honest(&e);
+    assert_within_targets(&e);
+    assert_as_the_readme_says("bundled bay", &e);
+    assert!(e.runs.iter().all(|r| r.warnings.is_empty()), "{:?}", e.runs);
 }
 
 /// The bay again with its scanner's range error slope (0.05 mm/deg), which calibrate.yaml
-/// estimates: the frame is as good as without it.
+/// estimates: the frame is as good as without it (the README's figures for the bay hold).
 #[test]
-#[ignore]
-fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
+#[ignore = "20 calibration sweeps per scene: run by .ci/run"]
+fn bay_with_a_range_slope_as_the_readme_says() {
     let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 5e-5);
     assert_honest(&e);
-    assert_within_limits(&e);
+    assert_within_targets(&e);
+    assert_as_the_readme_says("bundled bay", &e);
     assert!(
         e.runs
             .iter()
@@ -128,15 +213,6 @@ fn bay_with_a_range_slope_stays_within_the_reported_sigma() {
         "{:?}",
         e.runs
     );
-}
-
-#[test]
-#[ignore]
-fn bay_meets_the_issue_limits_over_seeds_modes_and_bias() {
-    let e = full_sweep("pipelines/scenes/bay-calibration.yaml", 0.0);
-    assert_honest(&e);
-    assert_within_limits(&e);
-    assert!(e.runs.iter().all(|r| r.warnings.is_empty()), "{:?}", e.runs);
 }
 
 /// One calibration sweep of `scene` at 12 deg/s, 50 Hz (a quicker sweep than the bay's 4 deg/s,
