@@ -467,95 +467,65 @@ struct Stated {
     /// RSSI1: width in bits and value range, if sent.
     rssi: Option<(u8, u16, u16)>,
     /// Layer-angle values in the order they repeat (1/100 deg); `[0]` for one plane.
-    layers: &'static [i16],
+    layers: Vec<i16>,
 }
 
-const STATED: [Stated; 4] = [
-    Stated {
-        file: "20210302_lms111.pcapng.json",
-        device: "LMS111",
-        family: "LMS1xx",
-        frames: 277,
-        scans: 172,
-        version: 1,
-        serial: 18090362,
-        telegram_counters: (63336, 63507),
-        scan_counters: (4, 175),
-        scan_frequency: 5000,
-        measurement_frequency: 360,
-        start: -450000,
-        step: 5000,
-        beams: 541,
-        zeros: 0,
-        dist_max: 1841,
-        dist_min: Some(62),
-        rssi: None,
-        layers: &[0],
-    },
-    Stated {
-        file: "20210301_lms511.pcapng.json",
-        device: "LMS511",
-        family: "LMS5xx",
-        frames: 277,
-        scans: 136,
-        version: 0,
-        serial: 18110550,
-        telegram_counters: (10203, 10338),
-        scan_counters: (10335, 10470),
-        scan_frequency: 2500,
-        measurement_frequency: 540,
-        start: -50000,
-        step: 1667,
-        beams: 1141,
-        zeros: 34,
-        dist_max: 2921,
-        dist_min: None,
-        rssi: Some((8, 0, 254)),
-        layers: &[0],
-    },
-    Stated {
-        file: "20210125-tim781s-scandata.pcapng.json",
-        device: "TiM781S",
-        family: "TiM",
-        frames: 277,
-        scans: 140,
-        version: 1,
-        serial: 18480390,
-        telegram_counters: (39216, 39355),
-        scan_counters: (39236, 39375),
-        scan_frequency: 1500,
-        measurement_frequency: 162,
-        start: -450000,
-        step: 3333,
-        beams: 811,
-        zeros: 0,
-        dist_max: 2983,
-        dist_min: Some(277),
-        rssi: Some((16, 7501, 34807)),
-        layers: &[0],
-    },
-    Stated {
-        file: "20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json",
-        device: "MRS1104",
-        family: "MRS1000",
-        frames: 172,
-        scans: 96,
-        version: 1,
-        serial: 17100001,
-        telegram_counters: (21835, 21930),
-        scan_counters: (21835, 21930),
-        scan_frequency: 5000,
-        measurement_frequency: 180,
-        start: -475000,
-        step: 2500,
-        beams: 1101,
-        zeros: 1722,
-        dist_max: 6148,
-        dist_min: Some(95),
-        rssi: None,
-        layers: &[250, -500, 0, -250],
-    },
-];
+/// The stated figures, one row a recording, the columns [`Stated`]'s fields in order: file,
+/// device, family, frames, scans, version, serial, telegram and scan counters (first..last),
+/// scan and measurement frequency, DIST1 start, step and beams, zeros, largest and smallest
+/// range (`-`: not stated), RSSI1 as bits:min..max (`-`: not sent), layer angles.
+const STATED: &str = "\
+20210302_lms111.pcapng.json | LMS111 | LMS1xx | 277 | 172 | 1 | 18090362 | 63336..63507 | 4..175 | 5000 | 360 | -450000 | 5000 | 541 | 0 | 1841 | 62 | - | 0
+20210301_lms511.pcapng.json | LMS511 | LMS5xx | 277 | 136 | 0 | 18110550 | 10203..10338 | 10335..10470 | 2500 | 540 | -50000 | 1667 | 1141 | 34 | 2921 | - | 8:0..254 | 0
+20210125-tim781s-scandata.pcapng.json | TiM781S | TiM | 277 | 140 | 1 | 18480390 | 39216..39355 | 39236..39375 | 1500 | 162 | -450000 | 3333 | 811 | 0 | 2983 | 277 | 16:7501..34807 | 0
+20210722_143600_ros2_mrs1104_sick_scan_xd.pcapng.json | MRS1104 | MRS1000 | 172 | 96 | 1 | 17100001 | 21835..21930 | 21835..21930 | 5000 | 180 | -475000 | 2500 | 1101 | 1722 | 6148 | 95 | - | 250,-500,0,-250";
+
+/// [`STATED`], read.
+fn stated() -> Vec<Stated> {
+    fn num<T: std::str::FromStr>(cell: &str) -> T
+    where
+        T::Err: std::fmt::Debug,
+    {
+        cell.parse()
+            .unwrap_or_else(|e| panic!("STATED: `{cell}`: {e:?}"))
+    }
+    fn range(cell: &str) -> (u16, u16) {
+        let (first, last) = cell.split_once("..").expect("first..last");
+        (num(first), num(last))
+    }
+    STATED
+        .lines()
+        .map(|line| {
+            let c: Vec<&'static str> = line.split('|').map(str::trim).collect();
+            assert_eq!(c.len(), 19, "STATED row: {line}");
+            Stated {
+                file: c[0],
+                device: c[1],
+                family: c[2],
+                frames: num(c[3]),
+                scans: num(c[4]),
+                version: num(c[5]),
+                serial: num(c[6]),
+                telegram_counters: range(c[7]),
+                scan_counters: range(c[8]),
+                scan_frequency: num(c[9]),
+                measurement_frequency: num(c[10]),
+                start: num(c[11]),
+                step: num(c[12]),
+                beams: num(c[13]),
+                zeros: num(c[14]),
+                dist_max: num(c[15]),
+                dist_min: (c[16] != "-").then(|| num(c[16])),
+                rssi: (c[17] != "-").then(|| {
+                    let (bits, bounds) = c[17].split_once(':').expect("bits:min..max");
+                    let (lo, hi) = range(bounds);
+                    (num(bits), lo, hi)
+                }),
+                layers: c[18].split(',').map(num::<i16>).collect(),
+            }
+        })
+        .collect()
+}
 
 /// Every bundled recording, decoded with no option (as an unseen capture would be): first
 /// the hand reading is held to what the recording's source states (counts, counters,
@@ -566,7 +536,9 @@ const STATED: [Stated; 4] = [
 #[test]
 fn every_recording_matches_its_source_beam_by_beam() {
     println!("device | frames | scans | beams/scan | first..last beam deg | step deg | layers | scan Hz | shot kHz | channels | points | no echo");
-    for st in &STATED {
+    let all = stated();
+    assert_eq!(all.len(), 4, "STATED rows");
+    for st in &all {
         let name = st.file;
         let raws = independent_reading(name);
         // The hand reading against the source's statements.
