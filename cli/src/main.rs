@@ -191,6 +191,8 @@ struct Cli {
 const PLUGIN_WORKER_ARG: &str = "__plugin-worker";
 
 fn main() -> ExitCode {
+    // Relative BEDSCAN_PLUGIN_PATH entries are from here (docs/writing-a-plugin.md).
+    let _ = bedscan_pipeline::plugin_host::start_dir();
     #[cfg(unix)]
     {
         use bedscan_pipeline::plugin_host::{isolated, worker};

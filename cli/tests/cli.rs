@@ -87,6 +87,15 @@ fn exit_codes() {
     assert_eq!(code, 2);
     let (code, _, _) = bedscan(&["run", "missing.yaml"], dir.path());
     assert_eq!(code, 2);
+    // A calibration source evaluate does not know: 2, naming the option and both sources
+    // (the message Python's bedscan.evaluate gives, with `--`).
+    let (code, _, stderr) = bedscan(&["evaluate", "--calibration", "guess"], dir.path());
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains(r#"--calibration "guess": use "pipeline" ("#)
+            && stderr.contains(r#" or "truth" ("#),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -11,7 +11,7 @@ use bedscan_pipeline::Registry;
 use bedscan_sim::scene::Scene;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_yaml_ng::Value;
 
 pub mod bays;
@@ -26,6 +26,44 @@ pub enum CalibrationSource {
     Pipeline,
     /// The simulator's true world_from_rotation, no range offset (isolates the measurement).
     Truth,
+}
+
+impl CalibrationSource {
+    /// The source a user names: `pipeline` or `truth` (`bedscan evaluate --calibration`,
+    /// Python's `bedscan.evaluate(calibration=...)`).
+    pub fn parse(name: &str) -> Result<Self, EvalError> {
+        match name {
+            "pipeline" => Ok(CalibrationSource::Pipeline),
+            "truth" => Ok(CalibrationSource::Truth),
+            other => Err(setup(format!(
+                "calibration {other:?}: use \"pipeline\" (a simulated calibration sweep through calibrate.yaml) or \"truth\" (the simulator's true transform)"
+            ))),
+        }
+    }
+}
+
+/// What a user asks `evaluate` for, in the units the command line and Python take
+/// (millimetres, percent, the calibration source by name); [`EvalOptions::from_request`]
+/// checks it and converts it. Python passes it as JSON, hence `Deserialize`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalRequest {
+    pub count: usize,
+    pub seed: u64,
+    pub trucks: Vec<String>,
+    pub bias_mm: f64,
+    pub sigma_mm: f64,
+    pub dust_percent: f64,
+    pub max_yaw_deg: f64,
+    /// `pipeline` or `truth` ([`CalibrationSource::parse`]).
+    pub calibration: String,
+    /// The repository's `pipelines/` directory.
+    pub pipelines: PathBuf,
+    pub segmenters: Vec<String>,
+    /// `--set` overrides of the truck pipelines.
+    pub sets: Vec<String>,
+    pub scene_sets: Vec<String>,
+    pub plugin_sets: Vec<String>,
 }
 
 /// What to evaluate.
@@ -66,17 +104,35 @@ pub struct EvalOptions {
     pub plugin_sets: Vec<String>,
 }
 
-/// The name under which [`EvalOptions::segmenters`] means the pipeline's own segmenter.
-pub const BUILTIN_SEGMENTER: &str = "builtin";
-
-/// The package that builds a shipped plugin, for the "not built" hint.
-fn shipped_plugin_package(name: &str) -> Option<&'static str> {
-    match name {
-        "bands" => Some("bedscan-plugin-bands"),
-        "minimal" => Some("bedscan-plugin-minimal"),
-        _ => None,
+impl EvalOptions {
+    /// The options of a user's request: the calibration source parsed, millimetres and
+    /// percent converted, trucks placed up to 0.5 m across and 1 m along, plugins looked up
+    /// where the command looks ([`plugin_host::search_dirs`]).
+    ///
+    /// [`plugin_host::search_dirs`]: bedscan_pipeline::plugin_host::search_dirs
+    pub fn from_request(r: EvalRequest) -> Result<Self, EvalError> {
+        Ok(EvalOptions {
+            count: r.count,
+            seed: r.seed,
+            trucks: r.trucks,
+            bias_m: r.bias_mm / 1000.0,
+            sigma_m: r.sigma_mm / 1000.0,
+            dust_fraction: r.dust_percent / 100.0,
+            max_yaw_deg: r.max_yaw_deg,
+            max_offset_m: [0.5, 1.0],
+            calibration: CalibrationSource::parse(&r.calibration)?,
+            pipelines_dir: r.pipelines,
+            truck_sets: r.sets,
+            scene_sets: r.scene_sets,
+            segmenters: r.segmenters,
+            plugin_dirs: bedscan_pipeline::plugin_host::search_dirs(),
+            plugin_sets: r.plugin_sets,
+        })
     }
 }
+
+/// The name under which [`EvalOptions::segmenters`] means the pipeline's own segmenter.
+pub const BUILTIN_SEGMENTER: &str = "builtin";
 
 /// The `--set`s that make a truck pipeline use `segmenter`, with the plugin file it resolved
 /// to. A plugin is looked up by the `plugin` stage's file-name convention in `dirs`; a plugin
@@ -103,17 +159,9 @@ fn segmenter_sets(
         None => (segmenter, None),
     };
     use bedscan_pipeline::plugin_host;
-    let path = plugin_host::resolve_name(name, dirs).map_err(|e| {
-        let build = match shipped_plugin_package(name) {
-            Some(package) => format!(
-                "; it ships with bedscan: build it with `cargo build --release -p {package}` (or `cargo build --release --workspace`), which puts it next to target/release/bedscan"
-            ),
-            // Its own workspace: it links libpython (docs/python.md).
-            None if name == "python" => "; it ships with bedscan: build it with `cargo build --release --manifest-path plugins/python/Cargo.toml --target-dir target` (docs/python.md)".into(),
-            None => String::new(),
-        };
-        setup(format!("segmenter `{segmenter}`: {e}{build}"))
-    })?;
+    // The error says how to build a plugin that ships with bedscan.
+    let path = plugin_host::resolve_name(name, dirs)
+        .map_err(|e| setup(format!("segmenter `{segmenter}`: {e}")))?;
     // Loading it here turns a stale or broken plugin into one clear error up front instead
     // of one failure per scene.
     plugin_host::load(&path).map_err(|e| setup(format!("segmenter `{segmenter}`: {e}")))?;
@@ -977,6 +1025,49 @@ mod tests {
             e.contains("--manifest-path plugins/python/Cargo.toml"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_calibration_source_is_parsed_by_name_and_a_wrong_one_lists_both() {
+        assert_eq!(
+            CalibrationSource::parse("pipeline").unwrap(),
+            CalibrationSource::Pipeline
+        );
+        assert_eq!(
+            CalibrationSource::parse("truth").unwrap(),
+            CalibrationSource::Truth
+        );
+        let e = CalibrationSource::parse("Truth").unwrap_err().to_string();
+        assert!(
+            e.starts_with("calibration \"Truth\": use \"pipeline\" (")
+                && e.contains("or \"truth\" ("),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_request_in_user_units_becomes_options_in_metres() {
+        // As Python sends it.
+        let request = |calibration: &str| -> EvalRequest {
+            serde_json::from_str(&format!(
+                r#"{{"count": 3, "seed": 7, "trucks": ["heavy"], "bias_mm": 20.0, "sigma_mm": 12.0,
+                "dust_percent": 1.0, "max_yaw_deg": 5.0, "calibration": "{calibration}",
+                "pipelines": "pipelines", "segmenters": [], "sets": ["a=1"], "scene_sets": [],
+                "plugin_sets": []}}"#
+            ))
+            .unwrap()
+        };
+        let o = EvalOptions::from_request(request("truth")).unwrap();
+        assert_eq!(
+            (o.count, o.seed, o.calibration),
+            (3, 7, CalibrationSource::Truth)
+        );
+        assert_eq!((o.bias_m, o.sigma_m, o.dust_fraction), (0.02, 0.012, 0.01));
+        assert_eq!(o.truck_sets, ["a=1"]);
+        let e = EvalOptions::from_request(request("file"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("calibration \"file\": use"), "{e}");
     }
 
     fn options(pipelines_dir: PathBuf) -> EvalOptions {

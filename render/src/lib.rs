@@ -24,7 +24,7 @@ use bedscan_pipeline::{Frame, PointCloud, StageError};
 use nalgebra::{Matrix4, Vector3};
 use rayon::prelude::*;
 
-use svg::{nice_length, Anchor, Canvas, Panel, Px};
+use svg::{nice_length, Anchor, Canvas, Panel, Px, TICKS_BELOW_PX, TICKS_LEFT_PX};
 
 /// Picture options. The defaults suit a screen; nothing in them is specific to a bay or truck.
 #[derive(Clone, Debug)]
@@ -158,6 +158,9 @@ struct Classified {
     classes: Vec<Class>,
     /// Class index of every point.
     of_point: Vec<u16>,
+    /// How many classes at the end are boards of a calibration, which the calibration
+    /// view draws over W's axes.
+    boards_last: usize,
 }
 
 fn classify_by_label(cloud: &PointCloud) -> Classified {
@@ -187,6 +190,7 @@ fn classify_by_label(cloud: &PointCloud) -> Classified {
     Classified {
         classes,
         of_point: point_labels.iter().map(|&l| slot[l as usize]).collect(),
+        boards_last: 0,
     }
 }
 
@@ -200,6 +204,34 @@ fn draw_points<F>(
     opts: &RenderOptions,
     project: F,
 ) where
+    F: Fn(Vector3<f64>) -> Option<(f64, f64)> + Sync,
+{
+    let dots = dots_by_class(panel, cloud, classified, opts, project);
+    draw_classes(canvas, classified, &dots, opts, 0..dots.len());
+}
+
+/// Draws the dots of the classes `which` (indices into `classified.classes`).
+fn draw_classes(
+    canvas: &mut Canvas,
+    classified: &Classified,
+    dots: &[Vec<Px>],
+    opts: &RenderOptions,
+    which: std::ops::Range<usize>,
+) {
+    for k in which {
+        canvas.dots(&dots[k], &classified.classes[k].colour, opts.dot_px);
+    }
+}
+
+/// The dots [`draw_points`] draws, per class.
+fn dots_by_class<F>(
+    panel: &Panel,
+    cloud: &PointCloud,
+    classified: &Classified,
+    opts: &RenderOptions,
+    project: F,
+) -> Vec<Vec<Px>>
+where
     F: Fn(Vector3<f64>) -> Option<(f64, f64)> + Sync,
 {
     let cell = opts.cell_px.max(0.5);
@@ -236,9 +268,7 @@ fn draw_points<F>(
             dots[key % n_classes].push(px);
         }
     }
-    for (class, points) in classified.classes.iter().zip(&dots) {
-        canvas.dots(points, &class.colour, opts.dot_px);
-    }
+    dots
 }
 
 /// A bold heading; returns the y of the first line under it.
@@ -345,6 +375,18 @@ fn fmt_mm(metres: f64) -> String {
     format!("{:.1} mm", if mm == 0.0 { 0.0 } else { mm })
 }
 
+/// A value and its 1-sigma in millimetres, with as many decimals as the sigma's first
+/// significant digit needs (at least one, at most three): 9.92 ± 0.05 mm, not 9.9 ± 0.0.
+fn fmt_with_sigma_mm(metres: f64, sigma_m: f64) -> String {
+    let sigma_mm = sigma_m * 1000.0;
+    let decimals = if sigma_mm > 0.0 && sigma_mm.is_finite() {
+        (-sigma_mm.log10().floor()).clamp(1.0, 3.0) as usize
+    } else {
+        1
+    };
+    format!("{:.decimals$} ± {sigma_mm:.decimals$} mm", metres * 1000.0)
+}
+
 fn fmt_point_mm(p: &[f64; 3]) -> String {
     format!("({:.1}, {:.1}, {:.1}) mm", p[0], p[1], p[2])
 }
@@ -390,16 +432,16 @@ pub fn bed_top_view(
     let lo = |v: [f64; 4]| v.iter().copied().fold(f64::INFINITY, f64::min) - opts.margin_m;
     let hi = |v: [f64; 4]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max) + opts.margin_m;
     let panel = Panel::fit(
-        PAD_PX,
-        TITLE_PX,
+        PAD_PX + TICKS_LEFT_PX,
+        TITLE_PX + 14.0,
         opts.max_width_px,
         opts.max_height_px,
         (lo(xs), hi(xs)),
         (lo(ys), hi(ys)),
     );
     let mut canvas = Canvas::new(
-        panel.width + SIDEBAR_PX + 3.0 * PAD_PX,
-        panel.height.max(560.0) + TITLE_PX + PAD_PX,
+        panel.left + panel.width + SIDEBAR_PX + 2.0 * PAD_PX,
+        (panel.top + panel.height + TICKS_BELOW_PX).max(560.0 + TITLE_PX) + PAD_PX,
     );
     canvas.text(
         (PAD_PX, 28.0),
@@ -507,20 +549,17 @@ pub fn bed_top_view(
         r##"fill="#d00""##,
     );
 
-    // Front marker: the truck drives toward its cab.
+    // Front marker: the truck drives toward its cab. Its label goes beyond the arrowhead,
+    // on the arrow's line, so that it covers neither the head nor the shaft.
     let front_at = px(corners.centre());
     let front_to = px(corners.centre() + fwd * (corners.a.metric_distance(&corners.b) * 0.25));
     canvas.arrow(front_at, front_to, "#555", 2.0, false);
-    canvas.text(
-        (front_to.0, front_to.1 - 8.0),
-        "forward (cab)",
-        12.0,
-        Anchor::Middle,
-        r##"fill="#555""##,
-    );
+    let (label_at, anchor) = beyond_tip(front_at, front_to, 10.0);
+    canvas.text(label_at, "forward (cab)", 12.0, anchor, r##"fill="#555""##);
 
     axis_glyph(&mut canvas, &panel, ("x", "y"));
     panel.scale_bar(&mut canvas);
+    panel.ticks(&mut canvas, ("x", "y"));
     panel.frame(&mut canvas);
 
     let side = panel.left + panel.width + 2.0 * PAD_PX;
@@ -535,8 +574,66 @@ pub fn bed_top_view(
     if !m.source.is_empty() {
         lines.push(format!("by: {}", m.source));
     }
+    lines.extend(sweep_lines(cloud));
     text_block(&mut canvas, side, y, "Measurement", &lines);
     Ok(canvas.finish())
+}
+
+/// Where a label of 12 px text goes past the tip of the arrow `from -> tip`, `gap` pixels
+/// clear of it, and how it is anchored: its near end (or, for an arrow up or down, its
+/// middle) toward the tip.
+fn beyond_tip(from: Px, tip: Px, gap: f64) -> (Px, Anchor) {
+    let (dx, dy) = (tip.0 - from.0, tip.1 - from.1);
+    let len = dx.hypot(dy).max(1e-9);
+    let (ux, uy) = (dx / len, dy / len);
+    let anchor = if ux > 0.5 {
+        Anchor::Start
+    } else if ux < -0.5 {
+        Anchor::End
+    } else {
+        Anchor::Middle
+    };
+    // The baseline is 4 px under the text's middle; text is about 9 px tall above it.
+    let x = tip.0 + ux * gap;
+    let y = tip.1 + uy * (gap + 6.0) + 4.0;
+    ((x, y), anchor)
+}
+
+/// The platform angles the cloud's beams cover, and, for a sweep a little short of a half
+/// or a whole turn, that the thin white wedge from under the scanner is the part not swept
+/// (deskew keeps no beam past the last angle sample): lines for a sidebar.
+fn sweep_lines(cloud: &PointCloud) -> Vec<String> {
+    let Some(alpha) = cloud.alpha_deg.as_ref() else {
+        return vec![];
+    };
+    let (lo, hi) = alpha
+        .iter()
+        .filter(|a| a.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &a| {
+            (lo.min(a), hi.max(a))
+        });
+    if lo > hi {
+        return vec![];
+    }
+    let span = (hi - lo) as f64;
+    let mut lines = vec![format!(
+        "sweep: alpha {lo:.1} .. {hi:.1} deg ({span:.1} deg)"
+    )];
+    for turn in [180.0, 360.0] {
+        let short = turn - span;
+        if short > 0.05 && short < 5.0 {
+            lines.push(format!(
+                "  {short:.1} deg short of {}: the thin",
+                if turn == 180.0 {
+                    "a half turn"
+                } else {
+                    "a turn"
+                }
+            ));
+            lines.push("  white wedge from the scanner is unswept".to_string());
+        }
+    }
+    lines
 }
 
 /// Two small arrows in the top-right corner naming the panel's axes.
@@ -706,7 +803,13 @@ pub fn bed_side_view(
             1.5,
             r#"stroke-dasharray="8 4""#,
         );
-        let x_dim = span + opts.margin_m * 0.45;
+        // The dimension right of the bed, moved in as far as its label needs to stay inside
+        // the panel (about 7.2 px a character at 13 px), but never onto the bed.
+        let label = format!("height {:.1} mm", m.figures.height_mm);
+        let label_m = (7.2 * label.len() as f64 + 16.0) / panel.px_per_m;
+        let x_dim = (span + opts.margin_m * 0.45)
+            .min(span + opts.margin_m - label_m)
+            .max(span + 0.05);
         let base = panel.px(x_dim, floor_z);
         let top = panel.px(x_dim, floor_z + height);
         canvas.arrow(base, top, "#222", 1.2, true);
@@ -726,7 +829,7 @@ pub fn bed_side_view(
         );
         canvas.text(
             (base.0 + 8.0, (base.1 + top.1) / 2.0 + 4.0),
-            &format!("height {:.1} mm", m.figures.height_mm),
+            &label,
             13.0,
             Anchor::Start,
             "",
@@ -809,10 +912,57 @@ fn plane_colour(k: u16) -> &'static str {
     }
 }
 
-/// Groups calibration points by plane id (0 first, drawn underneath), naming each plane by
-/// the axis of W its normal is closest to. That is how a person checks the calibration: the
-/// ground must come out as z = 0, the board over the x axis as y = 0, the other as x = 0.
-fn classify_by_plane(cloud_w: &PointCloud) -> (Classified, Vec<String>) {
+/// What a calibration file says of the RANSAC planes (`diagnostics.planes` and
+/// `diagnostics.rejected_planes`, as `calibrate_321` writes them): which plane id it took for
+/// each of its three planes, and which it rejected.
+#[derive(Default)]
+struct PlaneRoles {
+    /// (plane id, role name) of the ground, board 2 and board 3, in that order.
+    used: Vec<(u16, &'static str)>,
+    rejected: Vec<u16>,
+}
+
+impl PlaneRoles {
+    const NAMES: [&'static str; 3] = ["the ground", "board 2 (over x_W)", "board 3 (over y_W)"];
+
+    fn of(cal: &Calibration) -> Self {
+        let id = |v: &serde_json::Value| {
+            v.get("plane_id")
+                .and_then(|i| i.as_u64())
+                .and_then(|i| u16::try_from(i).ok())
+        };
+        let list = |key: &str| {
+            cal.diagnostics
+                .get(key)
+                .and_then(|p| p.as_array())
+                .map(|a| a.iter().map(id).collect::<Vec<_>>())
+                .unwrap_or_default()
+        };
+        let used: Vec<Option<u16>> = list("planes");
+        PlaneRoles {
+            // All three or none: a file written otherwise (planes given in the options)
+            // names no RANSAC planes.
+            used: if used.len() == 3 && used.iter().all(Option::is_some) {
+                used.iter().flatten().copied().zip(Self::NAMES).collect()
+            } else {
+                vec![]
+            },
+            rejected: list("rejected_planes").into_iter().flatten().collect(),
+        }
+    }
+
+    fn role(&self, k: u16) -> Option<&'static str> {
+        self.used.iter().find(|(id, _)| *id == k).map(|(_, r)| *r)
+    }
+}
+
+/// Groups calibration points by plane id, naming each plane by its role in the calibration
+/// (`roles`) or, for a file that names none, by the axis of W its normal is closest to. That
+/// is how a person checks the calibration: the ground must come out as z = 0, the board over
+/// the x axis as y = 0, the other as x = 0. Drawn underneath: points on no plane, then the
+/// planes the calibration rejected (grey), then the ground, then the boards, so that a board
+/// seen edge-on from above stays visible over the ground.
+fn classify_by_plane(cloud_w: &PointCloud, roles: &PlaneRoles) -> (Classified, Vec<String>) {
     let Some(ids) = cloud_w.plane_id.as_ref() else {
         return (classify_by_label(cloud_w), Vec::new());
     };
@@ -821,22 +971,39 @@ fn classify_by_plane(cloud_w: &PointCloud) -> (Classified, Vec<String>) {
     for &k in ids.iter() {
         counts[k as usize] += 1;
     }
+    let rank = |k: u16| {
+        if k == 0 {
+            (0, k)
+        } else if roles.rejected.contains(&k) {
+            (1, k)
+        } else {
+            match roles.used.iter().position(|(id, _)| *id == k) {
+                Some(i) => (3 + i, k),
+                None => (2, k),
+            }
+        }
+    };
+    let mut present: Vec<u16> = (0..=max_id as u16)
+        .filter(|&k| counts[k as usize] > 0)
+        .collect();
+    present.sort_by_key(|&k| rank(k));
     let mut notes = Vec::new();
     let mut slot = vec![0u16; max_id + 1];
     let mut classes = Vec::new();
-    for k in 0..=max_id {
-        if counts[k] == 0 {
-            continue;
-        }
-        slot[k] = classes.len() as u16;
+    for k in present {
+        let count = counts[k as usize];
+        slot[k as usize] = classes.len() as u16;
+        let rejected = roles.rejected.contains(&k);
         let name = if k == 0 {
             "on no plane".to_string()
+        } else if rejected {
+            format!("plane {k}: rejected by the calibration")
         } else {
             // A fit on at most ~20k of the plane's points is plenty for naming it.
-            let step = counts[k].div_ceil(20_000);
+            let step = count.div_ceil(20_000);
             let fit = fit_plane(
                 (0..cloud_w.len())
-                    .filter(|&i| ids[i] as usize == k)
+                    .filter(|&i| ids[i] == k)
                     .step_by(step)
                     .map(|i| cloud_w.point(i))
                     .collect::<Vec<_>>(),
@@ -849,7 +1016,7 @@ fn classify_by_plane(cloud_w: &PointCloud) -> (Classified, Vec<String>) {
                         .max_by(|a, b| a.0.total_cmp(&b.0))
                         .unwrap_or((1.0, "z"));
                     let tilt = axis.clamp(-1.0, 1.0).acos().to_degrees();
-                    let role = match which {
+                    let by_axis = match which {
                         "z" => "ground",
                         "y" => "board over the x axis",
                         _ => "board over the y axis",
@@ -858,19 +1025,69 @@ fn classify_by_plane(cloud_w: &PointCloud) -> (Classified, Vec<String>) {
                         "plane {k}: {which} = {}, normal {tilt:.2} deg from {which}",
                         fmt_mm(fit.offset / axis.max(1e-12) * n_sign(n, which))
                     ));
-                    format!("plane {k} ({role})")
+                    match roles.role(k) {
+                        Some(role) => format!("plane {k}: {role}"),
+                        None => format!("plane {k} ({by_axis})"),
+                    }
                 }
                 None => format!("plane {k}"),
             }
         };
         classes.push(Class {
             name,
-            colour: plane_colour(k as u16).to_string(),
-            count: counts[k],
+            colour: if rejected { "#9e9e9e" } else { plane_colour(k) }.to_string(),
+            count,
         });
     }
     let of_point = ids.iter().map(|&k| slot[k as usize]).collect();
-    (Classified { classes, of_point }, notes)
+    // The boards sort last (rank 4 and 5) when both have points.
+    let boards_last = if roles.used.len() == 3
+        && roles.used[1..]
+            .iter()
+            .all(|(id, _)| counts.get(*id as usize).is_some_and(|&c| c > 0))
+    {
+        2
+    } else {
+        0
+    };
+    (
+        Classified {
+            classes,
+            of_point,
+            boards_last,
+        },
+        notes,
+    )
+}
+
+/// The cloud in R with every range corrected as the calibration says (measured = true +
+/// offset + slope x (theta - 90 deg)): each point moved back along its beam, whose direction
+/// in R is Rz(alpha) (0, cos theta, sin theta) (docs/frames.md). `None` when there is
+/// nothing to correct or the cloud lacks the beams' angles (or is multi-layer, whose
+/// elevations are not in the cloud).
+fn ranges_corrected(cloud: &PointCloud, cal: &Calibration) -> Option<PointCloud> {
+    let (offset, slope) = (cal.range_offset_m, cal.range_offset_slope_m_per_deg);
+    if (offset == 0.0 && slope == 0.0) || cloud.layer.is_some() {
+        return None;
+    }
+    let (alpha, theta) = (cloud.alpha_deg.as_ref()?, cloud.beam_angle_deg.as_ref()?);
+    let moved: Vec<[f32; 3]> = (0..cloud.len())
+        .into_par_iter()
+        .map(|i| {
+            let (a, t) = ((alpha[i] as f64).to_radians(), theta[i] as f64);
+            let b = offset + slope * (t - 90.0);
+            let t = t.to_radians();
+            let dir = Vector3::new(-a.sin() * t.cos(), a.cos() * t.cos(), t.sin());
+            let p = cloud.point(i) - dir * b;
+            [p.x as f32, p.y as f32, p.z as f32]
+        })
+        .collect();
+    Some(cloud.with_xyz(
+        cloud.frame,
+        moved.iter().map(|p| p[0]).collect(),
+        moved.iter().map(|p| p[1]).collect(),
+        moved.iter().map(|p| p[2]).collect(),
+    ))
 }
 
 /// The sign of the normal's component along `axis` (so a plane's position reads as `x = ...`).
@@ -899,9 +1116,21 @@ pub fn calibration_view(
     cal.check()
         .map_err(|e| StageError::input(format!("calibration: {e}")))?;
     let world_from_rotation = cal.world_from_rotation();
-    let cloud_w = match cloud.frame {
-        Frame::Rotation => to_world(cloud, &world_from_rotation),
-        Frame::World | Frame::Unknown => cloud.clone(),
+    // What the calibration believes: in R the ranges are corrected by its offset before the
+    // move to W, so the ground comes out at z = 0 (uncorrected, a 10 mm range bias puts it
+    // at about -7 mm, which reads as an error of W).
+    let (cloud_w, drawn) = match cloud.frame {
+        Frame::Rotation => match ranges_corrected(cloud, cal) {
+            Some(corrected) => (
+                to_world(&corrected, &world_from_rotation),
+                "drawn: ranges less the range offset, in W",
+            ),
+            None => (
+                to_world(cloud, &world_from_rotation),
+                "drawn: the ranges as measured, in W",
+            ),
+        },
+        Frame::World | Frame::Unknown => (cloud.clone(), "drawn: the cloud as given, in W"),
         Frame::Lidar => return Err(StageError::input(
             "the calibration view needs the cloud in frame R or W, got frame L (deskew it first)",
         )),
@@ -909,7 +1138,8 @@ pub fn calibration_view(
     let sensor = world_from_rotation
         .transform_point(&nalgebra::Point3::origin())
         .coords;
-    let (classified, notes) = classify_by_plane(&cloud_w);
+    let roles = PlaneRoles::of(cal);
+    let (classified, notes) = classify_by_plane(&cloud_w, &roles);
 
     // Region: the bulk of the points on planes (2..98 % quantiles: the ground reaches far),
     // the origin and the sensor, plus a margin.
@@ -1012,9 +1242,10 @@ pub fn calibration_view(
             Anchor::Start,
             "",
         );
-        draw_points(&mut canvas, panel, &cloud_w, &classified, opts, |p| {
-            Some(project(p))
-        });
+        // The boards last, over W's axes: seen from above a board is a line along an axis.
+        let dots = dots_by_class(panel, &cloud_w, &classified, opts, |p| Some(project(p)));
+        let boards = dots.len() - classified.boards_last;
+        draw_classes(&mut canvas, &classified, &dots, opts, 0..boards);
         let o = project(Vector3::zeros());
         let o_px = panel.px(o.0, o.1);
         for (axis, name, colour) in [
@@ -1037,6 +1268,7 @@ pub fn calibration_view(
                 &format!(r#"fill="{colour}" font-weight="bold""#),
             );
         }
+        draw_classes(&mut canvas, &classified, &dots, opts, boards..dots.len());
         canvas.circle(o_px, 3.5, "black", "black");
         canvas.text((o_px.0 - 6.0, o_px.1 + 16.0), "o2", 12.0, Anchor::End, "");
         let s = project(sensor);
@@ -1068,7 +1300,12 @@ pub fn calibration_view(
         "Points",
         &classified.classes,
     );
-    let mut lines = notes;
+    let mut lines = vec![drawn.to_string()];
+    lines.extend(notes);
+    lines.extend(sweep_lines(&cloud_w));
+    if !roles.rejected.is_empty() {
+        lines.push("rejected planes: see rejected_planes in the file".to_string());
+    }
     let o2_r = cal.origin_in_rotation() * 1000.0;
     lines.push(format!(
         "o2 in R: ({:.1}, {:.1}, {:.1}) mm",
@@ -1081,9 +1318,8 @@ pub fn calibration_view(
         sensor.z * 1000.0
     ));
     lines.push(format!(
-        "range offset: {:.1} ± {:.1} mm",
-        cal.range_offset_m * 1000.0,
-        cal.range_offset_sigma_m * 1000.0
+        "range offset: {}",
+        fmt_with_sigma_mm(cal.range_offset_m, cal.range_offset_sigma_m)
     ));
     lines.push("world_from_rotation:".to_string());
     for row in cal.world_from_rotation.iter().take(3) {

@@ -288,6 +288,68 @@ impl Panel {
     }
 }
 
+impl Panel {
+    /// Coordinate ticks outside the plot area: along the bottom edge for u and the left
+    /// edge for v, every round step (1, 2 or 5 x 10^k m, about eight along the longer
+    /// side), labelled in metres, with the axes' names (`names`) after the last labels.
+    /// Needs [`TICKS_LEFT_PX`] free left of the panel and [`TICKS_BELOW_PX`] below it.
+    pub fn ticks(&self, canvas: &mut Canvas, names: (&str, &str)) {
+        let span_u = self.width / self.px_per_m;
+        let span_v = self.height / self.px_per_m;
+        let step = nice_length(span_u.max(span_v) / 8.0);
+        let decimals = if step >= 1.0 {
+            0
+        } else {
+            (-step.log10()).ceil() as usize
+        };
+        let label = |value: f64| {
+            let text = format!("{value:.decimals$}");
+            // No "-0" for a tick at zero.
+            if text.trim_start_matches(['-', '0', '.']).is_empty() {
+                text.trim_start_matches('-').to_string()
+            } else {
+                text
+            }
+        };
+        let steps = |from: f64, span: f64| {
+            ((from / step).ceil() as i64)..=(((from + span) / step).floor() as i64)
+        };
+        let bottom = self.top + self.height;
+        for k in steps(self.u_min, span_u) {
+            let u = k as f64 * step;
+            let x = self.left + (u - self.u_min) * self.px_per_m;
+            canvas.line((x, bottom), (x, bottom + 5.0), "#666", 1.0, "");
+            canvas.text((x, bottom + 17.0), &label(u), 11.0, Anchor::Middle, "");
+        }
+        canvas.text(
+            (self.left + self.width, bottom + 31.0),
+            &format!("{} (m)", names.0),
+            11.0,
+            Anchor::End,
+            "",
+        );
+        let v_min = self.v_max - span_v;
+        for k in steps(v_min, span_v) {
+            let v = k as f64 * step;
+            let y = self.top + (self.v_max - v) * self.px_per_m;
+            canvas.line((self.left - 5.0, y), (self.left, y), "#666", 1.0, "");
+            canvas.text((self.left - 7.0, y + 4.0), &label(v), 11.0, Anchor::End, "");
+        }
+        canvas.text(
+            (self.left - 7.0, self.top - 6.0),
+            &format!("{} (m)", names.1),
+            11.0,
+            Anchor::End,
+            "",
+        );
+    }
+}
+
+/// Room [`Panel::ticks`] needs left of a panel (labels of up to four characters).
+pub const TICKS_LEFT_PX: f64 = 36.0;
+/// Room [`Panel::ticks`] needs below a panel (labels and the axis name).
+pub const TICKS_BELOW_PX: f64 = 36.0;
+
 /// The largest of 1, 2, 5 x 10^k not above `target` (and at least 1 mm).
 pub fn nice_length(target: f64) -> f64 {
     let target = target.max(1e-3);
@@ -328,6 +390,30 @@ mod tests {
             push_tenths(&mut s, v);
             assert_eq!(s, format!("{:.1}", (v * 10.0f64).round() / 10.0), "{v}");
         }
+    }
+
+    #[test]
+    fn ticks_sit_on_round_metres_with_their_labels() {
+        // 0..4 m across 800 px: a tick every 0.5 m, labelled 0.0 .. 4.0.
+        let p = Panel::fit(50.0, 20.0, 800.0, 800.0, (-0.1, 3.9), (-1.3, 0.7));
+        let mut canvas = Canvas::new(900.0, 900.0);
+        p.ticks(&mut canvas, ("x", "y"));
+        let svg = canvas.finish();
+        assert!(
+            svg.contains(">0.0</text>") && svg.contains(">3.5</text>"),
+            "{svg}"
+        );
+        assert!(!svg.contains(">-0.0<") && !svg.contains(">4.0<"), "{svg}");
+        assert!(
+            svg.contains(">-1.0</text>") && svg.contains(">0.5</text>"),
+            "{svg}"
+        );
+        assert!(svg.contains(">x (m)<") && svg.contains(">y (m)<"), "{svg}");
+        // The tick at u = 0 is 0.1 m right of the left edge.
+        assert!(
+            svg.contains(r#"<line x1="70.0" y1="420.0" x2="70.0" y2="425.0""#),
+            "{svg}"
+        );
     }
 
     #[test]

@@ -269,6 +269,123 @@ fn calibration_view_names_the_planes_by_the_axes_of_w() {
         .contains("frame L"));
 }
 
+#[test]
+fn top_view_has_ticks_and_a_forward_label_clear_of_its_arrow() {
+    let bed = Bed::new(V3::new(2.0, 1.0, 0.0), 3.0);
+    let svg = bed_top_view(&bed.cloud(7), &bed.measurement(), &RenderOptions::default()).unwrap();
+    let doc = parse(&svg);
+    let t = texts(&doc);
+    assert!(
+        t.iter().any(|s| s == "x (m)") && t.iter().any(|s| s == "y (m)"),
+        "{t:?}"
+    );
+    // Ticks every whole metre or half metre: the bed's corner A at x = 2 m is inside.
+    assert!(t.iter().any(|s| s == "2" || s == "2.0"), "{t:?}");
+    // The forward arrow (grey, 2 px) and its label: the label's anchor is past the tip.
+    let arrow = doc
+        .descendants()
+        .find(|n| n.has_tag_name("line") && n.attribute("stroke") == Some("#555"))
+        .unwrap();
+    let (x1, y1, x2, y2) = (
+        attr(&arrow, "x1"),
+        attr(&arrow, "y1"),
+        attr(&arrow, "x2"),
+        attr(&arrow, "y2"),
+    );
+    let label = doc
+        .descendants()
+        .find(|n| n.has_tag_name("text") && n.text() == Some("forward (cab)"))
+        .unwrap();
+    let (lx, ly) = (attr(&label, "x"), attr(&label, "y"));
+    let along = ((lx - x2) * (x2 - x1) + (ly - 4.0 - y2) * (y2 - y1)) / (x2 - x1).hypot(y2 - y1);
+    assert!(
+        along >= 9.0,
+        "the label is {along:.1} px past the arrow's tip"
+    );
+}
+
+/// The calibration file of `calibration_scene` as calibrate_321 writes it: RANSAC planes 1-3
+/// taken, a plane 4 rejected; and a 10 mm range offset.
+fn with_roles(mut cal: Calibration) -> Calibration {
+    cal.diagnostics = serde_json::json!({
+        "planes": [{"plane_id": 1}, {"plane_id": 2}, {"plane_id": 3}],
+        "rejected_planes": [{"plane_id": 4, "reason": "not the ground"}],
+    });
+    cal.range_offset_m = 0.010;
+    cal.range_offset_sigma_m = 0.00005;
+    cal
+}
+
+#[test]
+fn calibration_view_names_the_planes_the_calibration_used_and_rejected() {
+    let (mut cloud, cal) = calibration_scene();
+    let mut ids = cloud.plane_id.as_ref().unwrap().to_vec();
+    *ids.last_mut().unwrap() = 4; // the lone point: a plane the calibration rejected
+    cloud = cloud.with_plane_ids(ids);
+    let svg = calibration_view(&cloud, &with_roles(cal), &RenderOptions::default()).unwrap();
+    let t = texts(&parse(&svg));
+    for expected in [
+        "plane 1: the ground: 3600 pts",
+        "plane 2: board 2 (over x_W): 3600 pts",
+        "plane 3: board 3 (over y_W): 3600 pts",
+        "plane 4: rejected by the calibration: 1 pts",
+        "range offset: 10.00 ± 0.05 mm",
+        "drawn: the ranges as measured, in W",
+    ] {
+        assert!(
+            t.iter().any(|s| s == expected),
+            "missing {expected:?} in {t:?}"
+        );
+    }
+    // Rejected planes get no position line; the boards are drawn after (over) the ground.
+    assert!(
+        !t.iter()
+            .any(|s| s.starts_with("plane 4:") && s.contains(" = ")),
+        "{t:?}"
+    );
+    let legend: Vec<&String> = t.iter().filter(|s| s.ends_with(" pts")).collect();
+    assert!(
+        legend[0].starts_with("plane 4") && legend[1].starts_with("plane 1"),
+        "{legend:?}"
+    );
+}
+
+#[test]
+fn calibration_view_draws_the_ranges_corrected_by_the_offset() {
+    // Beams from R's origin (the arm ignored) to the ground z_W = 0 of calibration_scene's
+    // W, each measured 10 mm long as the offset says; drawn corrected, the ground is z = 0.
+    let (cloud, cal) = calibration_scene();
+    let cal = with_roles(cal);
+    let ids = cloud.plane_id.as_ref().unwrap();
+    let (mut points, mut alpha, mut theta, mut planes) = (vec![], vec![], vec![], vec![]);
+    for (i, &id) in ids.iter().enumerate() {
+        let p = cloud.point(i);
+        let range = p.norm();
+        let t = (p.z / range).asin();
+        let a = (-p.x).atan2(p.y);
+        let dir = V3::new(-a.sin() * t.cos(), a.cos() * t.cos(), t.sin());
+        points.push(p + dir * cal.range_offset_m);
+        alpha.push(a.to_degrees() as f32);
+        theta.push(t.to_degrees() as f32);
+        planes.push(id);
+    }
+    let mut measured = PointCloud::from_points(Frame::Rotation, &points).with_plane_ids(planes);
+    measured.alpha_deg = Some(alpha.into());
+    measured.beam_angle_deg = Some(theta.into());
+    let t = texts(&parse(
+        &calibration_view(&measured, &cal, &RenderOptions::default()).unwrap(),
+    ));
+    assert!(
+        t.iter()
+            .any(|s| s == "drawn: ranges less the range offset, in W"),
+        "{t:?}"
+    );
+    let ground = t.iter().find(|s| s.starts_with("plane 1: z = ")).unwrap();
+    assert!(ground.starts_with("plane 1: z = 0.0 mm"), "{ground}");
+    let board = t.iter().find(|s| s.starts_with("plane 3: x = ")).unwrap();
+    assert!(board.starts_with("plane 3: x = 0.0 mm"), "{board}");
+}
+
 /// `write_svg` replaces a picture atomically: the new picture is a new file renamed over the
 /// old one (a reader holding the old file keeps reading it whole, never a mix), a write that
 /// fails leaves what was there and no temporary file beside it.

@@ -202,12 +202,19 @@ impl Stage for PluginStage {
             Runner::Isolated(instance) => instance.segment(cloud, planes),
         }
         .map_err(|e| stage_error(e, "path"))?;
-        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        // Counted by code first, then named: not a map lookup with string compares per point
+        // (this is part of every plugin call's overhead, plugins/python/bench/call_overhead.py).
+        let mut by_code = [0usize; 256];
         for &l in &segmented.labels {
-            *counts
-                .entry(labels::name(l).expect("the host checked every label"))
-                .or_default() += 1;
+            by_code[l as usize] += 1;
         }
+        let counts: BTreeMap<&str, usize> = (0..=255u8)
+            .filter(|&l| by_code[l as usize] > 0)
+            .map(|l| {
+                let name = labels::name(l).expect("the host checked every label");
+                (name, by_code[l as usize])
+            })
+            .collect();
         let summary = serde_json::json!({
             "plugin": self.info.name,
             "version": self.info.version,

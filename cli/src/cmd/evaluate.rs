@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use bedscan_eval::calibration::{calibration_table, evaluate_calibration, CalibrationOptions};
-use bedscan_eval::{evaluate, table, CalibrationSource, EvalOptions};
+use bedscan_eval::{evaluate, table, EvalOptions, EvalRequest};
 use bedscan_sim::Mode;
 
 use crate::Failure;
@@ -95,28 +95,23 @@ pub fn run(args: Args) -> Result<(), Failure> {
     if args.calibration_accuracy {
         return run_calibration_accuracy(args);
     }
-    let calibration = match args.calibration.as_str() {
-        "pipeline" => CalibrationSource::Pipeline,
-        "truth" => CalibrationSource::Truth,
-        other => return Err(Failure::invalid(format!("--calibration {other}: use pipeline or truth"))),
-    };
-    let options = EvalOptions {
+    let request = EvalRequest {
         count: args.count,
         seed: args.seed,
         trucks: args.trucks,
-        bias_m: args.bias_mm / 1000.0,
-        sigma_m: args.sigma_mm / 1000.0,
-        dust_fraction: args.dust_percent / 100.0,
+        bias_mm: args.bias_mm,
+        sigma_mm: args.sigma_mm,
+        dust_percent: args.dust_percent,
         max_yaw_deg: args.max_yaw_deg,
-        max_offset_m: [0.5, 1.0],
-        calibration,
-        pipelines_dir: args.pipelines,
-        truck_sets: args.sets,
-        scene_sets: args.scene_sets,
+        calibration: args.calibration,
+        pipelines: args.pipelines,
         segmenters: args.segmenter,
-        plugin_dirs: bedscan_pipeline::plugin_host::search_dirs(),
+        sets: args.sets,
+        scene_sets: args.scene_sets,
         plugin_sets: vec![],
     };
+    // Its errors name the field first: as an option here.
+    let options = EvalOptions::from_request(request).map_err(|e| Failure::invalid(format!("--{e}")))?;
     let (_temp, work) = work_dir(args.work)?;
     let registry = bedscan_stages::builtin_registry();
     let evaluation = evaluate(&options, &registry, &work).map_err(Failure::invalid)?;

@@ -46,12 +46,14 @@ pub enum PluginError {
     #[error("plugin file {} is {what}, not a shared library", path.display())]
     NotAFile { path: PathBuf, what: String },
     #[error(
-        "no plugin named `{name}`: looked for {file} in {searched} (set {PLUGIN_PATH_ENV} to the directories holding plugins, or give `path:`)"
+        "no plugin named `{name}`: looked for {file} in {searched} (set {PLUGIN_PATH_ENV} to the directories holding plugins, or give `path:`){build}"
     )]
     NameNotFound {
         name: String,
         file: String,
         searched: String,
+        /// How to build it, for a plugin that ships with bedscan ([`build_hint`]); or empty.
+        build: String,
     },
     #[error("invalid plugin name `{name}`: use letters, digits and `_` only")]
     BadName { name: String },
@@ -180,22 +182,68 @@ pub fn plugin_file_name(name: &str) -> String {
 
 /// The directories searched for `name:` plugins: those in `BEDSCAN_PLUGIN_PATH` (the
 /// platform's path-list syntax, `:` on Unix), then the directory of the running executable
-/// (where cargo puts the workspace's plugins next to `bedscan`).
+/// (where cargo puts the workspace's plugins next to `bedscan`). A relative entry is taken
+/// from the directory the process started in ([`start_dir`]), whatever the working
+/// directory is when a plugin is looked up.
 pub fn search_dirs() -> Vec<PathBuf> {
-    let mut dirs: Vec<PathBuf> = std::env::var_os(PLUGIN_PATH_ENV)
+    let exe_dir = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf));
+    search_dirs_from(
+        std::env::var_os(PLUGIN_PATH_ENV).as_deref(),
+        start_dir(),
+        exe_dir,
+    )
+}
+
+/// [`search_dirs`] from the variable's value, the start directory and the executable's
+/// directory.
+fn search_dirs_from(
+    plugin_path: Option<&std::ffi::OsStr>,
+    start: Option<&Path>,
+    exe_dir: Option<PathBuf>,
+) -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = plugin_path
         .map(|v| {
-            std::env::split_paths(&v)
+            std::env::split_paths(v)
                 .filter(|p| !p.as_os_str().is_empty())
+                .map(|p| match start {
+                    Some(start) if p.is_relative() => start.join(p),
+                    _ => p,
+                })
                 .collect()
         })
         .unwrap_or_default();
-    if let Some(dir) = std::env::current_exe()
-        .ok()
-        .and_then(|e| e.parent().map(Path::to_path_buf))
-    {
-        dirs.push(dir);
-    }
+    dirs.extend(exe_dir);
     dirs
+}
+
+/// The working directory when the process started (more exactly: at the first call, which
+/// `bedscan`'s `main` and the Python module's import make before anything else), against
+/// which relative entries of `BEDSCAN_PLUGIN_PATH` are resolved. A later change of
+/// directory (a notebook's `os.chdir`, a test's `monkeypatch.chdir`) would otherwise make a
+/// relative entry find a plugin on one call and not on the next. `None` when the working
+/// directory was unreadable (removed): relative entries are then left as they are.
+pub fn start_dir() -> Option<&'static Path> {
+    static START: OnceLock<Option<PathBuf>> = OnceLock::new();
+    START
+        .get_or_init(|| std::env::current_dir().ok())
+        .as_deref()
+}
+
+/// How to build a plugin that ships with bedscan, for the "not found" error: the workspace's
+/// plugins are crates that `cargo run` and `cargo build` (the default member, the CLI) do
+/// not build; the python plugin has its own workspace (it links libpython).
+pub fn build_hint(name: &str) -> Option<String> {
+    let package = match name {
+        "bands" => "bedscan-plugin-bands",
+        "minimal" => "bedscan-plugin-minimal",
+        "python" => return Some("it ships with bedscan: build it with `cargo build --release --manifest-path plugins/python/Cargo.toml --target-dir target` (docs/python.md)".into()),
+        _ => return None,
+    };
+    Some(format!(
+        "it ships with bedscan: build it with `cargo build --release -p {package}` (or `cargo build --release --workspace`), which puts it next to target/release/bedscan"
+    ))
 }
 
 /// Finds plugin `name` in `dirs` (first match wins).
@@ -210,6 +258,7 @@ pub fn resolve_name(name: &str, dirs: &[PathBuf]) -> Result<PathBuf, PluginError
         .ok_or_else(|| PluginError::NameNotFound {
             name: name.into(),
             file: file.clone(),
+            build: build_hint(name).map_or(String::new(), |h| format!("; {h}")),
             searched: if dirs.is_empty() {
                 "no directory".into()
             } else {
@@ -790,6 +839,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn relative_plugin_path_entries_are_taken_from_the_start_directory() {
+        let path = std::env::join_paths(["target/debug", "/opt/plugins", ""]).unwrap();
+        let dirs = search_dirs_from(
+            Some(&path),
+            Some(Path::new("/work/repo")),
+            Some(PathBuf::from("/usr/bin")),
+        );
+        assert_eq!(
+            dirs,
+            [
+                PathBuf::from("/work/repo/target/debug"),
+                PathBuf::from("/opt/plugins"),
+                PathBuf::from("/usr/bin"),
+            ]
+        );
+        // Without a start directory (it was removed) they stay relative.
+        let dirs = search_dirs_from(Some(std::ffi::OsStr::new("plugins")), None, None);
+        assert_eq!(dirs, [PathBuf::from("plugins")]);
+        assert_eq!(search_dirs_from(None, None, None), Vec::<PathBuf>::new());
+    }
+
+    #[test]
     fn labels_of_the_abi_are_the_label_set() {
         let mut abi_labels = abi::label::ALL.to_vec();
         let mut ours: Vec<u8> = labels::BED_LABELS.iter().map(|(c, _)| *c).collect();
@@ -815,7 +886,14 @@ mod tests {
         assert!(matches!(missing, PluginError::NameNotFound { .. }));
         assert!(
             text.contains(&plugin_file_name("other"))
-                && text.contains(&a.path().display().to_string()),
+                && text.contains(&a.path().display().to_string())
+                && !text.contains("ships with bedscan"),
+            "{text}"
+        );
+        // A plugin that ships with bedscan but is not built: the error says how to build it.
+        let text = resolve_name("bands", &dirs).unwrap_err().to_string();
+        assert!(
+            text.ends_with("; it ships with bedscan: build it with `cargo build --release -p bedscan-plugin-bands` (or `cargo build --release --workspace`), which puts it next to target/release/bedscan"),
             "{text}"
         );
         assert!(matches!(
