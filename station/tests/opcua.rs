@@ -372,10 +372,27 @@ fn a_plc_calls_measure_over_opcua_and_reads_what_the_http_api_serves() {
 fn anonymous_only_when_enabled_passwords_from_a_file_and_bad_clients_leave_it_up() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("robot.pass"), "correct horse\n").unwrap();
+    // A user who logs in with a certificate (and signs with its key) instead of a password.
+    let user = opcua::types::ApplicationDescription {
+        application_uri: "urn:bedscan:test-plc-user".into(),
+        application_name: "test PLC user".into(),
+        ..Default::default()
+    };
+    let (user_cert, user_key) = (
+        dir.path().join("plc-user.der"),
+        dir.path().join("plc-user.pem"),
+    );
+    opcua::crypto::CertificateStore::create_certificate_and_key(
+        &user.into(),
+        true,
+        &user_cert,
+        &user_key,
+    )
+    .unwrap();
     let file = station_file(
         dir.path(),
         UNTIL_ALPHA,
-        "opcua:\n  endpoint: opc.tcp://127.0.0.1:0/bedscan\n  users: { robot: { password_file: robot.pass } }\n  trust_client_certs: true\n",
+        "opcua:\n  endpoint: opc.tcp://127.0.0.1:0/bedscan\n  users: { robot: { password_file: robot.pass } }\n  certificate_users: { plc: plc-user.der }\n  trust_client_certs: true\n",
     );
     let config = StationConfig::load(&file).unwrap();
     let plc = serve(config, Box::new(FakeLink::new(FakeFaults::default())));
@@ -440,6 +457,39 @@ fn anonymous_only_when_enabled_passwords_from_a_file_and_bad_clients_leave_it_up
         )
         .unwrap();
     assert_eq!(text(&plc.read(&again, &[nodes::STATE])[0]), "done");
+    // The certificate user.
+    let by_cert = plc
+        .connect(
+            secure,
+            IdentityToken::new_x509_path(&user_cert, &user_key).unwrap(),
+        )
+        .unwrap();
+    assert_eq!(text(&plc.read(&by_cert, &[nodes::STATE])[0]), "done");
+    // A certificate that is not a user's is refused.
+    let stranger = opcua::types::ApplicationDescription {
+        application_uri: "urn:bedscan:test-stranger".into(),
+        application_name: "stranger".into(),
+        ..Default::default()
+    };
+    let (cert, key) = (
+        dir.path().join("stranger.der"),
+        dir.path().join("stranger.pem"),
+    );
+    opcua::crypto::CertificateStore::create_certificate_and_key(
+        &stranger.into(),
+        true,
+        &cert,
+        &key,
+    )
+    .unwrap();
+    let e = plc
+        .connect(secure, IdentityToken::new_x509_path(&cert, &key).unwrap())
+        .err()
+        .expect("no login with a stranger's certificate");
+    assert!(
+        e.contains("Rejected") || e.contains("Invalid"),
+        "stranger: {e}"
+    );
 }
 
 #[test]
