@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import os
 import warnings
 from typing import Any, Iterable, Mapping, Optional, Sequence, Union
@@ -281,6 +282,28 @@ def sweep_params(sweep: PathArg) -> dict:
     return params
 
 
+def _finite(name: str, value: Any) -> float:
+    """``value`` as a float for the evaluation's options (JSON has no NaN), or an error naming it."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not math.isfinite(number):
+        raise EvaluateError(f"{name} {value!r}: give a finite number")
+    return number
+
+
+def _whole(name: str, value: Any) -> int:
+    """``value`` as an int of 0 or more (numpy integers too), or an error naming it."""
+    try:
+        number = operator.index(value)
+    except TypeError:
+        number = -1
+    if number < 0:
+        raise EvaluateError(f"{name} {value!r}: give a whole number, 0 or more")
+    return number
+
+
 def evaluate(
     count: int = 20,
     seed: int = 1,
@@ -311,14 +334,19 @@ def evaluate(
     keeps the recordings.
     Raises :class:`EvaluateError` when the evaluation cannot be set up; a scene that gives
     no result is counted in the summary's ``failed``."""
-    args = dict(
+    bias_mm, sigma_mm, dust_percent, max_yaw_deg = (
+        _finite(name, value) for name, value in (
+            ("bias_mm", bias_mm), ("sigma_mm", sigma_mm), ("dust_percent", dust_percent),
+            ("max_yaw_deg", max_yaw_deg)))
+    count, seed = _whole("count", count), _whole("seed", seed)
+    request = dict(
         count=count, seed=seed, trucks=list(trucks), bias_mm=bias_mm, sigma_mm=sigma_mm,
         dust_percent=dust_percent, max_yaw_deg=max_yaw_deg, calibration=calibration,
         pipelines=os.fspath(pipelines), segmenters=list(segmenters), sets=list(sets),
         scene_sets=list(scene_sets), plugin_sets=list(plugin_sets),
-        work=None if work is None else os.fspath(work),
     )
-    return json.loads(_native.evaluate(args))
+    return json.loads(_native.evaluate(json.dumps(request),
+                                       None if work is None else os.fspath(work)))
 
 
 def evaluate_calibration(

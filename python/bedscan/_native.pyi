@@ -40,8 +40,9 @@ def write_las(path: _Path, frame: str, n: int, columns: dict[str, bytes]) -> Non
 def simulate(scene: _Path, out: _Path, seed: Optional[int] = None) -> str:
     """truth.json's content as JSON text."""
 
-def evaluate(args: dict) -> str:
-    """`bedscan evaluate --json`'s output."""
+def evaluate(request: str, work: Optional[str] = None) -> str:
+    """`bedscan evaluate --json`'s output; ``request`` is the options as JSON (bedscan_eval's
+    EvalRequest: bedscan.evaluate's keywords but ``work``)."""
 
 def evaluate_calibration_accuracy(args: dict) -> str:
     """`bedscan evaluate --calibration-accuracy --json`'s output."""

@@ -14,7 +14,7 @@ use std::ffi::OsString;
 use std::path::PathBuf;
 
 use bedscan_eval::calibration::{evaluate_calibration, CalibrationOptions};
-use bedscan_eval::{evaluate as evaluate_trucks, CalibrationSource, EvalOptions};
+use bedscan_eval::{evaluate as evaluate_trucks, EvalOptions, EvalRequest};
 use bedscan_pipeline::config::Pipeline;
 use bedscan_pipeline::exec::RunOptions;
 use bedscan_pipeline::{las, plugin_host, Frame, PointCloud};
@@ -257,58 +257,18 @@ fn simulate(py: Python<'_>, scene: PathBuf, out: PathBuf, seed: Option<u64>) -> 
     })
 }
 
-/// The options of `bedscan evaluate`, in its units (millimetres, percent).
-#[derive(FromPyObject)]
-#[pyo3(from_item_all)]
-struct EvaluateArgs {
-    count: usize,
-    seed: u64,
-    trucks: Vec<String>,
-    bias_mm: f64,
-    sigma_mm: f64,
-    dust_percent: f64,
-    max_yaw_deg: f64,
-    calibration: String,
-    pipelines: PathBuf,
-    segmenters: Vec<String>,
-    sets: Vec<String>,
-    scene_sets: Vec<String>,
-    plugin_sets: Vec<String>,
-    work: Option<PathBuf>,
-}
-
 /// Simulates truck scenes, calibrates and measures each, and compares with the truth, like
-/// `bedscan evaluate --json`; returns that JSON text.
+/// `bedscan evaluate --json`; returns that JSON text. `request` is [`EvalRequest`] as JSON
+/// (the options of `bedscan evaluate`, in its units), `work` keeps the recordings.
 #[pyfunction]
-fn evaluate(py: Python<'_>, args: EvaluateArgs) -> PyResult<String> {
-    let calibration = match args.calibration.as_str() {
-        "pipeline" => CalibrationSource::Pipeline,
-        "truth" => CalibrationSource::Truth,
-        other => {
-            return Err(EvaluateError::new_err(format!(
-                "calibration {other:?}: use \"pipeline\" or \"truth\""
-            )))
-        }
-    };
-    let options = EvalOptions {
-        count: args.count,
-        seed: args.seed,
-        trucks: args.trucks,
-        bias_m: args.bias_mm / 1000.0,
-        sigma_m: args.sigma_mm / 1000.0,
-        dust_fraction: args.dust_percent / 100.0,
-        max_yaw_deg: args.max_yaw_deg,
-        max_offset_m: [0.5, 1.0],
-        calibration,
-        pipelines_dir: args.pipelines,
-        truck_sets: args.sets,
-        scene_sets: args.scene_sets,
-        segmenters: args.segmenters,
-        plugin_dirs: plugin_host::search_dirs(),
-        plugin_sets: args.plugin_sets,
-    };
+#[pyo3(signature = (request, work=None))]
+fn evaluate(py: Python<'_>, request: &str, work: Option<PathBuf>) -> PyResult<String> {
+    let request: EvalRequest = serde_json::from_str(request)
+        .map_err(|e| EvaluateError::new_err(format!("evaluate's options: {e}")))?;
+    let options =
+        EvalOptions::from_request(request).map_err(|e| EvaluateError::new_err(e.to_string()))?;
     py.detach(|| {
-        let (_temp, work) = work_dir(args.work)?;
+        let (_temp, work) = work_dir(work)?;
         let registry = bedscan_stages::builtin_registry();
         let evaluation = evaluate_trucks(&options, &registry, &work)
             .map_err(|e| EvaluateError::new_err(e.to_string()))?;
@@ -374,6 +334,9 @@ fn _plugin_worker(py: Python<'_>) -> PyResult<()> {
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
+    // Relative BEDSCAN_PLUGIN_PATH entries are from the directory of the import, whatever
+    // os.chdir does later (docs/python.md).
+    let _ = plugin_host::start_dir();
     let executable: PathBuf = py.import("sys")?.getattr("executable")?.extract()?;
     if !executable.as_os_str().is_empty() {
         plugin_host::isolated::set_worker_command(plugin_host::isolated::WorkerCommand {

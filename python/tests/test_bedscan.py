@@ -20,6 +20,8 @@ REPO = Path(__file__).resolve().parents[2]
 PIPELINES = REPO / "pipelines"
 SCENES = PIPELINES / "scenes"
 BEDSCAN = Path(os.environ.get("BEDSCAN_BIN", REPO / "target" / "debug" / "bedscan"))
+# The working directory of `import bedscan`: relative BEDSCAN_PLUGIN_PATH entries are from here.
+START = Path.cwd()
 
 # CI builds it: there a missing command is a failure, not a skip.
 needs_cli = pytest.mark.skipif(
@@ -292,6 +294,40 @@ def test_evaluate_compares_a_python_segmenter_with_the_builtin(monkeypatch):
         assert seg["summary"]["scenes"] == 1 and seg["summary"]["failed"] == 0, seg
     with pytest.raises(bedscan.EvaluateError, match="script nowhere.py"):
         bedscan.evaluate(count=1, segmenters=["python:nowhere.py"])
+
+
+def test_a_relative_plugin_path_is_from_the_directory_of_the_import(tmp_path, monkeypatch):
+    """A relative BEDSCAN_PLUGIN_PATH entry is taken from the working directory `import
+    bedscan` ran in, so that a later os.chdir does not lose the plugins (it did: "no plugin
+    named `python`" on some runs of these tests, which change directory)."""
+    plugin_dir = (START / os.environ.get("BEDSCAN_PLUGIN_PATH", BEDSCAN.parent)).resolve()
+    example = REPO / "plugins" / "python" / "examples" / "height_bands.py"
+    # The bands plugin (.ci/run builds it with the workspace), else the python plugin.
+    plugins = [(name, options) for name, options in (
+        ("bands", {}), ("python", {"segment.script": example}))
+        if (plugin_dir / f"libbedscan_{name}.so").is_file()]
+    if not plugins and not os.environ.get("CI"):
+        pytest.skip(f"no plugin built in {plugin_dir} (cargo build -p bedscan-plugin-bands)")
+    name, options = (plugins or [("bands", {})])[0]
+    monkeypatch.setenv("BEDSCAN_PLUGIN_PATH", os.path.relpath(plugin_dir, START))
+    monkeypatch.chdir(tmp_path)
+    plugin = {"segment.type": "plugin", "segment.name": name, **options}
+    bedscan.validate(PIPELINES / "trucks" / "light.yaml", plugin)
+    # Not found: the error lists the directories searched, the relative one made absolute.
+    monkeypatch.setenv("BEDSCAN_PLUGIN_PATH", "no/such/dir")
+    with pytest.raises(bedscan.PipelineError, match=f"no plugin named `{name}`.*{START / 'no/such/dir'}"):
+        bedscan.validate(PIPELINES / "trucks" / "light.yaml", plugin)
+
+
+def test_evaluate_s_calibration_source_is_checked():
+    """The command's `--calibration` and this keyword share one parser and one message."""
+    with pytest.raises(bedscan.EvaluateError,
+                       match=r'^calibration "guess": use "pipeline" \(.*\) or "truth" \('):
+        bedscan.evaluate(count=1, calibration="guess")
+    with pytest.raises(bedscan.EvaluateError, match=r"^sigma_mm nan: give a finite number"):
+        bedscan.evaluate(count=1, sigma_mm=float("nan"))
+    with pytest.raises(bedscan.EvaluateError, match=r"^count -1: give a whole number"):
+        bedscan.evaluate(count=-1)
 
 
 def test_warnings_are_python_warnings(bay, tmp_path):
