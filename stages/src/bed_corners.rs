@@ -783,6 +783,8 @@ impl BedCorners {
                 sigma_m: sigma.total(),
                 sigma,
                 beams: strip.used,
+                face_lever: 0.0,
+                edge_point: Vector3::zeros(),
             })
         };
         let [a, b, c, d] = corners(fig);
@@ -856,7 +858,11 @@ impl BedCorners {
                 };
                 let face_var = through(&planes[k], &|face| height_at(face, floor0));
                 let floor_var = through(floor, &|floor| height_at(face0, floor));
-                edge.sigma.face_m = face_var.sqrt();
+                // The re-run edge moves in steps of whole beams (a one-sigma move of the face
+                // can leave it where it was): not less than the face's uncertainty where the
+                // beams pinning the edge cross it, through their lever.
+                let face_lever = edge.face_lever.abs() * distance_variance(&planes[k], &edge.edge_point).sqrt();
+                edge.sigma.face_m = face_var.sqrt().max(face_lever);
                 edge.sigma.floor_m = floor_var.sqrt();
                 edge.sigma_m = edge.sigma.total();
                 Ok(edge)

@@ -302,6 +302,12 @@ pub struct TopEdge {
     pub sigma: EdgeSigma,
     /// Beams (or strip points) that took part in the fit.
     pub beams: usize,
+    /// How much the edge moves per metre the face plane moves outward (the mean over the
+    /// beams crossing the face within 2 cm of the edge of where they cross it), and where
+    /// on the face those beams cross (their mean): the face plane's uncertainty there, times
+    /// this lever, is the height's `face_m` part. 0 and the origin for a strip's height.
+    pub face_lever: f64,
+    pub edge_point: Vector3<f64>,
 }
 
 /// The parts of a board height's 1-sigma (metres), independent and added in quadrature.
@@ -491,6 +497,8 @@ fn search_top_edge(
             sigma_m: 0.0,
             sigma: EdgeSigma::default(),
             beams: near.len(),
+            face_lever: 0.0,
+            edge_point: Vector3::zeros(),
         });
     }
     // Delete-one-block jackknife over stretches along the board: how much the edge depends
@@ -526,11 +534,31 @@ fn search_top_edge(
         jackknife_m: jackknife_sigma(&leave_out),
         ..Default::default()
     };
+    // A beam crosses the face at height up_s + (up . dir) (offset - n . sensor) / (n . dir):
+    // moving the face by d moves that by d (up . dir) / (n . dir), several times d for the
+    // steep beams that see a board from above.
+    let pinning: Vec<&&Beam> = near
+        .iter()
+        .filter(|b| (b.h_face - t).abs() < 0.02)
+        .collect();
+    let count = pinning.len().max(1) as f64;
+    let face_lever = pinning
+        .iter()
+        .map(|b| g.floor_normal.dot(&b.dir) / g.face_normal.dot(&b.dir))
+        .sum::<f64>()
+        / count;
+    let edge_point = pinning
+        .iter()
+        .map(|b| g.sensor + b.dir * b.face_range)
+        .sum::<Vector3<f64>>()
+        / count;
     Some(TopEdge {
         height_m: t,
         sigma_m: sigma.total(),
         sigma,
         beams: near.len(),
+        face_lever,
+        edge_point,
     })
 }
 
