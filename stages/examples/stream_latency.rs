@@ -19,7 +19,9 @@
 //!
 //! Both runs' measurements and reports (timings and the `streaming` record aside) are
 //! compared, and the process fails if they differ. Printed: each round's two latencies, the
-//! CPU time of the process over the round, and the medians.
+//! CPU time of the process over the round, where the streaming latency goes (the last push,
+//! completing the streamed stages, each stage the executor runs after them, writing
+//! report.json and the dumps), and the medians.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -79,6 +81,60 @@ fn simulate(scene: &Path, dir: &Path) -> Result<(PathBuf, PathBuf), String> {
     Ok((dir.join("capture.cola"), calibration))
 }
 
+/// Where a streaming run's time after the last byte goes, in ms: the last push, completing
+/// the streamed stages, then each executor stage's wall (its record's `wall_s`; stages that
+/// run side by side overlap) and what the executor spends outside the stages (handing
+/// over, the dumps' and report.json's commit).
+fn breakdown(report: &serde_json::Value, last_push_ms: f64) -> Vec<(String, f64)> {
+    let ms = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN) * 1e3;
+    let mut parts = vec![
+        ("last push".to_string(), last_push_ms),
+        (
+            "finish streamed".to_string(),
+            ms(&report["streaming"]["finish_streamed_s"]),
+        ),
+    ];
+    let stages = report["stages"].as_array().cloned().unwrap_or_default();
+    let mut last_end = 0.0f64;
+    for s in &stages {
+        let id = s["id"].as_str().unwrap_or("?");
+        parts.push((id.to_string(), ms(&s["wall_s"])));
+        last_end = last_end.max(ms(&s["end_s"]));
+    }
+    parts.push((
+        "after the stages (report, commit)".to_string(),
+        ms(&report["wall_s"]) - last_end,
+    ));
+    parts
+}
+
+/// The run's final measurement without its quality block, and a digest of all of it (the
+/// quality block holds every surface's fit): two builds that give the same digest measured
+/// the same to the bit.
+fn print_measurement(report: &serde_json::Value) {
+    let last = report["stages"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .rfind(|s| s.get("measurement").is_some_and(|m| !m.is_null()));
+    let Some(stage) = last else {
+        return;
+    };
+    let full = stage["measurement"].to_string();
+    // FNV-1a, 64 bits: a digest to compare by eye, not a security matter.
+    let digest = full.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    let mut brief = stage["measurement"].clone();
+    if let Some(map) = brief.as_object_mut() {
+        map.remove("quality");
+    }
+    println!(
+        "measurement of `{}` (digest {digest:016x} with its quality block): {brief}",
+        stage["id"].as_str().unwrap_or("?")
+    );
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -124,6 +180,7 @@ fn run() -> Result<(), String> {
         frames.len()
     );
     let (mut batch_ms, mut stream_ms) = (vec![], vec![]);
+    let mut per_part: Vec<Vec<(String, f64)>> = vec![];
     for round in 0..runs {
         let cpu0 = cpu_s();
         let t = Instant::now();
@@ -141,6 +198,7 @@ fn run() -> Result<(), String> {
         }
         let t = Instant::now();
         stream.push(last).map_err(|e| e.to_string())?;
+        let last_push_ms = t.elapsed().as_secs_f64() * 1e3;
         let streamed = stream.finish().map_err(|e| e.to_string())?;
         let stream_latency = t.elapsed().as_secs_f64() * 1e3;
         let cpu_stream = cpu_s() - cpu0;
@@ -161,8 +219,21 @@ fn run() -> Result<(), String> {
             finish_streamed * 1e3,
             cpu_stream * 1e3
         );
+        if round == 0 {
+            print_measurement(&batch.report);
+        }
+        let parts = breakdown(&streamed.report, last_push_ms);
+        println!(
+            "  after the last byte: {}",
+            parts
+                .iter()
+                .map(|(name, ms)| format!("{name} {ms:.1}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
         batch_ms.push(batch_latency);
         stream_ms.push(stream_latency);
+        per_part.push(parts);
     }
     if runs > 0 {
         println!(
@@ -170,6 +241,13 @@ fn run() -> Result<(), String> {
             median(&mut batch_ms),
             median(&mut stream_ms)
         );
+        let medians: Vec<String> = (0..per_part[0].len())
+            .map(|k| {
+                let mut v: Vec<f64> = per_part.iter().map(|p| p[k].1).collect();
+                format!("{} {:.1}", per_part[0][k].0, median(&mut v))
+            })
+            .collect();
+        println!("median ms after the last byte: {}", medians.join(", "));
     }
     Ok(())
 }

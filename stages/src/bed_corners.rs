@@ -611,7 +611,9 @@ impl BedCorners {
         let tops: [f64; 5] =
             std::array::from_fn(|k| views[k].as_ref().map_or(0.0, |v| v.top_guess_m));
         let (fitted, fig) = loop {
-            let fitted = self.fit_all(&groups, &views, model, &centre, &every)?;
+            // The first pass fits the floor's labelled points, as `floor0` did: reuse it.
+            let floor_fit = (pass == 0).then_some(&floor0);
+            let fitted = self.fit_all(&groups, &views, model, &centre, &every, floor_fit)?;
             let params: [(Vector3<f64>, f64); 5] =
                 std::array::from_fn(|k| (fitted.planes[k].normal, fitted.planes[k].offset));
             let fig = figures_from(&params).ok_or_else(|| {
@@ -877,6 +879,7 @@ impl BedCorners {
         model: FitModel,
         centre: &Vector3<f64>,
         every: &[Vector3<f64>],
+        floor_fit: Option<&RayPlane>,
     ) -> Result<Fitted, StageError> {
         let c = &self.config;
         let fits: Vec<Result<WallFit, StageError>> = groups
@@ -887,7 +890,9 @@ impl BedCorners {
                 if let Some(view) = views[k].as_ref().filter(|v| v.top_only) {
                     return self.fit_hidden_wall(k, g, view.outer_normal, model, centre, every);
                 }
-                let p = fit_plane_model(g, model, orient_hint(k, centre, g), c.trim_sigma)
+                let known = floor_fit.filter(|_| k == FLOOR).cloned();
+                let p = known
+                    .or_else(|| fit_plane_model(g, model, orient_hint(k, centre, g), c.trim_sigma))
                     .ok_or_else(|| StageError::failed(format!("{name}: its points do not define a plane")))?;
                 if p.spread_m[1] < c.min_spread_m {
                     return Err(StageError::failed(format!(
@@ -1052,7 +1057,7 @@ impl BedCorners {
                     .par_iter()
                     .map(|p| p + (p - s).normalize() * range_offset_sigma)
                     .collect();
-                let refit = self.fit_all(&shifted, views, model, centre, &shifted_every)?;
+                let refit = self.fit_all(&shifted, views, model, centre, &shifted_every, None)?;
                 let p: [(Vector3<f64>, f64); 5] =
                     std::array::from_fn(|k| (refit.planes[k].normal, refit.planes[k].offset));
                 if let Some(f1) = figures_from(&p) {

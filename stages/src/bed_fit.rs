@@ -68,53 +68,91 @@ pub fn fit_plane_model(
     orient: Vector3<f64>,
     trim_sigma: f64,
 ) -> Option<RayPlane> {
+    // Each point's beam direction is computed once here, not on every Gauss-Newton step and
+    // trimming pass (the floor's ~10^5 points go through some twenty of them): the same
+    // function of the same point, so the same bits. The passes keep indices into it, not
+    // copies (fresh multi-megabyte copies cost more in page faults than the sums).
+    let samples: Vec<Sample> = points
+        .par_iter()
+        .map(|p| Sample {
+            p: *p,
+            d: beam(p, model),
+        })
+        .collect();
+    let set = Samples(&samples);
+    let all: Vec<u32> = (0..points.len() as u32).collect();
     // The beam model's residual (orthogonal distance / cos of the incidence) can be lowered
     // by tilting the plane away from the beams: on a face seen at grazing incidence a few
     // stray points of a neighbouring surface, with residuals amplified by 1 / cos, would pull
     // it by degrees before they could be trimmed. So the set is cleaned on a plain fit first.
-    let start = solve(points, FitModel::Tls, orient, None)?;
-    let (kept, start) = trimmed(points, points, FitModel::Tls, orient, trim_sigma, start)?;
+    let start = solve(set, &all, FitModel::Tls, orient, None)?;
+    let (kept, start) = trimmed(set, all, FitModel::Tls, orient, trim_sigma, start)?;
     if model == FitModel::Tls {
-        return finish(&kept, model, start.0, start.1);
+        return finish(set, &kept, model, start.0, start.1);
     }
-    let start = solve(&kept, model, orient, Some(start))?;
-    let (kept, (normal, offset)) = trimmed(points, &kept, model, orient, trim_sigma, start)?;
-    finish(&kept, model, normal, offset)
+    let start = solve(set, &kept, model, orient, Some(start))?;
+    let (kept, (normal, offset)) = trimmed(set, kept, model, orient, trim_sigma, start)?;
+    finish(set, &kept, model, normal, offset)
+}
+
+/// A point and its beam's unit direction from the sensor (`None` for TLS, or a point at the
+/// sensor).
+#[derive(Clone, Copy)]
+struct Sample {
+    p: Vector3<f64>,
+    d: Option<Vector3<f64>>,
+}
+
+/// The points of one fit; the passes select among them by index.
+#[derive(Clone, Copy)]
+struct Samples<'a>(&'a [Sample]);
+
+impl<'a> Samples<'a> {
+    fn at<'i>(self, idx: &'i [u32]) -> impl Iterator<Item = Vector3<f64>> + Clone + 'i
+    where
+        'a: 'i,
+    {
+        let all = self.0;
+        idx.iter().map(move |&i| all[i as usize].p)
+    }
 }
 
 /// A plane as (unit normal, offset): `normal . p = offset`.
 type Plane = (Vector3<f64>, f64);
 
 /// Up to two trimming passes with a robust (MAD) scale of `model`'s residuals: each keeps
-/// the points of `points` within `trim_sigma` scales of the current plane and refits. Dust
+/// the points of `set` within `trim_sigma` scales of the current plane and refits. Dust
 /// and stray points of a neighbouring surface that slipped into the label must not pull it.
+/// `kept` indexes the points of the current plane's fit.
 fn trimmed(
-    points: &[Vector3<f64>],
-    kept: &[Vector3<f64>],
+    set: Samples<'_>,
+    mut kept: Vec<u32>,
     model: FitModel,
     orient: Vector3<f64>,
     trim_sigma: f64,
     (mut normal, mut offset): Plane,
-) -> Option<(Vec<Vector3<f64>>, Plane)> {
-    let mut kept = kept.to_vec();
+) -> Option<(Vec<u32>, Plane)> {
+    let points = set.0;
+    let mut residuals: Vec<f64> = Vec::new();
+    let mut abs: Vec<f64> = Vec::new();
     for _ in 0..2 {
-        let residuals: Vec<f64> = points
+        points
             .par_iter()
-            .map(|p| residual(&normal, offset, p, model))
-            .collect();
-        let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
+            .map(|s| residual(&normal, offset, s, model))
+            .collect_into_vec(&mut residuals);
+        residuals
+            .par_iter()
+            .map(|r| r.abs())
+            .collect_into_vec(&mut abs);
         let limit = trim_sigma * 1.4826 * median(&mut abs).max(1e-6);
-        let next: Vec<Vector3<f64>> = points
-            .iter()
-            .zip(&residuals)
-            .filter(|(_, r)| r.abs() <= limit)
-            .map(|(p, _)| *p)
+        let next: Vec<u32> = (0..points.len() as u32)
+            .filter(|&i| residuals[i as usize].abs() <= limit)
             .collect();
         if next.len() == kept.len() {
             break;
         }
         kept = next;
-        (normal, offset) = solve(&kept, model, orient, Some((normal, offset)))?;
+        (normal, offset) = solve(set, &kept, model, orient, Some((normal, offset)))?;
     }
     Some((kept, (normal, offset)))
 }
@@ -126,13 +164,13 @@ fn beam(p: &Vector3<f64>, model: FitModel) -> Option<Vector3<f64>> {
     }
 }
 
-/// Residual of `p`: along its beam for the ray model, orthogonal for TLS.
-fn residual(n: &Vector3<f64>, c: f64, p: &Vector3<f64>, model: FitModel) -> f64 {
-    let ortho = n.dot(p) - c;
-    match beam(p, model) {
+/// Residual of `s`: along its beam for the ray model, orthogonal for TLS.
+fn residual(n: &Vector3<f64>, c: f64, s: &Sample, model: FitModel) -> f64 {
+    let ortho = n.dot(&s.p) - c;
+    match (model, s.d) {
         // Beams that graze the plane say little about it; clamp so one cannot dominate.
-        Some(d) => ortho / clamp_cos(n.dot(&d)),
-        None => ortho,
+        (FitModel::Rays { .. }, Some(d)) => ortho / clamp_cos(n.dot(&d)),
+        _ => ortho,
     }
 }
 
@@ -164,9 +202,11 @@ fn oriented(n: Vector3<f64>, c: f64, orient: &Vector3<f64>) -> (Vector3<f64>, f6
     }
 }
 
-/// Normal equations (J^T J, J^T r, sum r^2) of the ray residuals at plane (n, c).
+/// Normal equations (J^T J, J^T r, sum r^2) of the ray residuals at plane (n, c), over the
+/// points `idx` of `set`.
 fn normal_equations(
-    points: &[Vector3<f64>],
+    set: Samples<'_>,
+    idx: &[u32],
     n: &Vector3<f64>,
     c: f64,
     basis: &[Vector3<f64>; 2],
@@ -175,13 +215,19 @@ fn normal_equations(
     // Summed chunk by chunk, then the chunks in order: the same bits on any thread count and
     // in every run (a fold over rayon's adaptive splits is not), so a capture measured twice
     // gives the identical result.
-    let chunk_sums: Vec<(Matrix3<f64>, Vector3<f64>, f64)> = points
+    let points = set.0;
+    let chunk_sums: Vec<(Matrix3<f64>, Vector3<f64>, f64)> = idx
         .par_chunks(SUM_CHUNK)
         .map(|chunk| {
             chunk.iter().fold(
                 (Matrix3::zeros(), Vector3::zeros(), 0.0),
-                |(mut jtj, mut jtr, mut ss), p| {
-                    let d = beam(p, model).unwrap_or(*n);
+                |(mut jtj, mut jtr, mut ss), &i| {
+                    let s = &points[i as usize];
+                    let p = &s.p;
+                    let d = match model {
+                        FitModel::Rays { .. } => s.d.unwrap_or(*n),
+                        FitModel::Tls => *n,
+                    };
                     let cos = clamp_cos(n.dot(&d));
                     let ortho = n.dot(p) - c;
                     let r = ortho / cos;
@@ -206,10 +252,11 @@ fn normal_equations(
 /// Points per partial sum of [`normal_equations`].
 const SUM_CHUNK: usize = 4096;
 
-/// The plane of `points` under `model`: TLS, or Gauss-Newton on the beam residuals from
-/// `start` (or from the TLS plane).
+/// The plane of the points `idx` of `set` under `model`: TLS, or Gauss-Newton on the beam
+/// residuals from `start` (or from the TLS plane).
 fn solve(
-    points: &[Vector3<f64>],
+    set: Samples<'_>,
+    idx: &[u32],
     model: FitModel,
     orient: Vector3<f64>,
     start: Option<Plane>,
@@ -217,7 +264,7 @@ fn solve(
     let (mut n, mut c) = match (model, start) {
         (FitModel::Rays { .. }, Some(start)) => start,
         _ => {
-            let tls = fit_plane(points.iter().copied())?;
+            let tls = fit_plane(set.at(idx))?;
             oriented(tls.normal, tls.offset, &orient)
         }
     };
@@ -227,7 +274,7 @@ fn solve(
     // The problem is nearly linear: a few steps converge (to 1e-9 rad and 10 nm).
     for _ in 0..8 {
         let basis = tangent_basis(&n);
-        let (jtj, jtr, _) = normal_equations(points, &n, c, &basis, model);
+        let (jtj, jtr, _) = normal_equations(set, idx, &n, c, &basis, model);
         let step = jtj.try_inverse()? * (-jtr);
         n = (n + basis[0] * step[0] + basis[1] * step[1]).normalize();
         c += step[2];
@@ -239,26 +286,27 @@ fn solve(
 }
 
 fn finish(
-    points: &[Vector3<f64>],
+    set: Samples<'_>,
+    idx: &[u32],
     model: FitModel,
     normal: Vector3<f64>,
     offset: f64,
 ) -> Option<RayPlane> {
-    let m = points.len();
+    let m = idx.len();
     if m < 4 {
         return None;
     }
     let tangent = tangent_basis(&normal);
-    let (jtj, _, ss) = normal_equations(points, &normal, offset, &tangent, model);
+    let (jtj, _, ss) = normal_equations(set, idx, &normal, offset, &tangent, model);
     let sigma2 = ss / (m - 3) as f64;
     let covariance = jtj.try_inverse()? * sigma2;
-    let rms_m = (points
-        .iter()
-        .map(|p| (normal.dot(p) - offset).powi(2))
+    let rms_m = (set
+        .at(idx)
+        .map(|p| (normal.dot(&p) - offset).powi(2))
         .sum::<f64>()
         / m as f64)
         .sqrt();
-    let tls = fit_plane(points.iter().copied())?;
+    let tls = fit_plane(set.at(idx))?;
     Some(RayPlane {
         normal,
         offset,
@@ -404,10 +452,30 @@ fn search_top_edge(
         block: usize,
     }
     let up_s = g.floor_normal.dot(&g.sensor) - g.floor_offset;
+    let guess = g.top_guess_m;
+    // Only beams crossing the face plane within NEAR_M of the guessed top are ever used
+    // (`near`, and `on_face` within it). Most of the sweep's beams cross it far from there:
+    // they are ruled out first in exact-enough arithmetic without the square root (the
+    // crossing's height and place along the board are ratios of dot products), with a
+    // margin a million times the rounding, and the rest are computed as before.
+    let depth = g.face_offset - g.face_normal.dot(&g.sensor);
+    let (along_s, margin) = (g.along.dot(&g.sensor), 1e-6);
+    let crosses_near_top = |v: &Vector3<f64>| {
+        let nv = g.face_normal.dot(v);
+        if nv <= 0.0 || depth <= 0.0 {
+            return false; // a cos <= 0 or a face behind the sensor: dropped below anyway
+        }
+        let h = up_s + depth * g.floor_normal.dot(v) / nv;
+        let a = along_s + depth * g.along.dot(v) / nv;
+        (h - guess).abs() < NEAR_M + margin && a >= g.span[0] - margin && a <= g.span[1] + margin
+    };
     let beams: Vec<Beam> = points
         .par_iter()
         .filter_map(|p| {
             let v = p - g.sensor;
+            if !crosses_near_top(&v) {
+                return None;
+            }
             let range = v.norm();
             let dir = v / range;
             let cos = g.face_normal.dot(&dir);
@@ -419,13 +487,18 @@ fn search_top_edge(
             let q = g.sensor + dir * face_range;
             let a = g.along.dot(&q);
             let share = (a - g.span[0]) / (g.span[1] - g.span[0]);
-            (face_range > 0.0 && a >= g.span[0] && a <= g.span[1]).then(|| Beam {
-                range,
-                face_range,
-                h_face: up_s + g.floor_normal.dot(&dir) * face_range,
-                dir,
-                block: ((share * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1),
-            })
+            let h_face = up_s + g.floor_normal.dot(&dir) * face_range;
+            (face_range > 0.0
+                && a >= g.span[0]
+                && a <= g.span[1]
+                && (h_face - guess).abs() < NEAR_M)
+                .then(|| Beam {
+                    range,
+                    face_range,
+                    h_face,
+                    dir,
+                    block: ((share * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1),
+                })
         })
         .collect();
     let on_face = beams
@@ -438,12 +511,8 @@ fn search_top_edge(
     if on_face < 20 {
         return None;
     }
-    let guess = g.top_guess_m;
     let cap = 3.0 * g.sigma_range_m;
-    let near: Vec<&Beam> = beams
-        .iter()
-        .filter(|b| (b.h_face - guess).abs() < 0.25)
-        .collect();
+    let near = &beams;
     let cost_without = |t: f64, skip: Option<usize>| -> f64 {
         near.iter()
             .filter(|b| Some(b.block) != skip)
@@ -537,7 +606,7 @@ fn search_top_edge(
     // A beam crosses the face at height up_s + (up . dir) (offset - n . sensor) / (n . dir):
     // moving the face by d moves that by d (up . dir) / (n . dir), several times d for the
     // steep beams that see a board from above.
-    let pinning: Vec<&&Beam> = near
+    let pinning: Vec<&Beam> = near
         .iter()
         .filter(|b| (b.h_face - t).abs() < 0.02)
         .collect();
@@ -566,6 +635,11 @@ fn search_top_edge(
 /// misfit, in this many steps (0.5 mm): far wider than the edge's sigma.
 const POSTERIOR_HALF_M: f64 = 0.04;
 const POSTERIOR_STEPS: usize = 160;
+
+/// [`top_edge`] uses the beams crossing the face plane within this of the guessed top
+/// (metres): the coarse search's 0.1 m either side, the fine ones' and the posterior's
+/// windows within it.
+const NEAR_M: f64 = 0.25;
 
 /// What [`inner_edge`] needs to know about a board whose inner face the sensor cannot see.
 pub struct StripGeometry {

@@ -63,6 +63,9 @@ pub const ADAPTIVE_ROUNDS: usize = 6;
 pub const DRAWS_PER_HYPOTHESIS: usize = 100;
 /// Hypotheses scored per pass over the points (the adaptive stop ignores the surplus).
 const HYPOTHESES_PER_PASS: usize = 32;
+/// Hypotheses of the first pass: a dominant plane (the ground) then needs a handful in all
+/// (99.9 % confidence at a 90 % inlier share: 6), so 32 would score mostly surplus.
+const FIRST_PASS_HYPOTHESES: usize = 8;
 /// Points per parallel scoring task (12 bytes each: fits in L2).
 const POINTS_PER_TASK: usize = 8192;
 
@@ -388,7 +391,14 @@ fn search(
     let mut needed = params.max_iterations;
     let mut done = 0;
     while done < needed {
-        let batch = HYPOTHESES_PER_PASS.min(params.max_iterations - done);
+        // Only hypotheses below `needed` count, and it only falls: score no more than that.
+        // The first pass is small because one good plane already cuts `needed` to a few.
+        let cap = if done == 0 {
+            FIRST_PASS_HYPOTHESES
+        } else {
+            HYPOTHESES_PER_PASS
+        };
+        let batch = cap.min(needed - done);
         let hyps: Vec<Option<Hypothesis>> = (done..done + batch)
             .into_par_iter()
             .map(|i| draw_hypothesis(rem, params, plane, i))

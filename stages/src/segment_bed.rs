@@ -329,12 +329,20 @@ fn argmax(v: &[f64]) -> usize {
 fn histogram(values: impl Iterator<Item = f64>, lo: f64, bin: f64, n: usize) -> Vec<f64> {
     let mut h = vec![0.0; n];
     for v in values {
-        let b = ((v - lo) / bin).floor();
-        if b >= 0.0 && (b as usize) < n {
-            h[b as usize] += 1.0;
+        if let Some(b) = bin_of(v, lo, bin, n) {
+            h[b] += 1.0;
         }
     }
     h
+}
+
+/// The bin of `v` among `n` bins of width `bin` from `lo`, if inside. `floor(t) >= 0` exactly
+/// when `t >= 0`, and for those a cast truncates to the floor: the same bin as
+/// `floor((v - lo) / bin)` without a libm call per value (the heading search bins millions).
+#[inline]
+fn bin_of(v: f64, lo: f64, bin: f64, n: usize) -> Option<usize> {
+    let t = (v - lo) / bin;
+    (t >= 0.0 && (t as usize) < n).then_some(t as usize)
 }
 
 fn smooth3(h: &[f64]) -> Vec<f64> {
@@ -598,13 +606,29 @@ impl SegmentBed {
         let n_half = (diagonal / bin).ceil();
         let reach = n_half * bin;
         let n = 2 * n_half as usize;
-        let sharpness = |pts: &[Vector2<f64>], yaw: f64| -> f64 {
+        // Offsets from the centre, once (the same bits as at every yaw).
+        let rel: Vec<Vector2<f64>> = pts.iter().map(|p| p - centre).collect();
+        let sharpness = |rel: &[Vector2<f64>], yaw: f64| -> f64 {
             let (s, co) = yaw.sin_cos();
             let f = Vector2::new(co * base.x - s * base.y, s * base.x + co * base.y);
             let l = Vector2::new(-f.y, f.x);
-            let hu = histogram(pts.iter().map(|p| (p - centre).dot(&f)), -reach, bin, n);
-            let hv = histogram(pts.iter().map(|p| (p - centre).dot(&l)), -reach, bin, n);
-            hu.iter().chain(&hv).map(|x| x * x).sum()
+            // Both histograms in one pass; whole counts, so u32 sums as the f64 ones did.
+            let (mut hu, mut hv) = (vec![0u32; n], vec![0u32; n]);
+            for d in rel {
+                if let Some(b) = bin_of(d.dot(&f), -reach, bin, n) {
+                    hu[b] += 1;
+                }
+                if let Some(b) = bin_of(d.dot(&l), -reach, bin, n) {
+                    hv[b] += 1;
+                }
+            }
+            hu.iter()
+                .chain(&hv)
+                .map(|&x| {
+                    let x = f64::from(x);
+                    x * x
+                })
+                .sum()
         };
         let best = |pts: &[Vector2<f64>], lo: f64, hi: f64, step: f64| -> f64 {
             let steps = ((hi - lo) / step).round() as usize;
@@ -621,10 +645,10 @@ impl SegmentBed {
         let max = c.max_yaw_deg.to_radians();
         // The coarse steps on a fifth of the points (the boards stand out in plan view
         // with far fewer), the fine ones on all.
-        let sparse: Vec<Vector2<f64>> = pts.iter().step_by(5).copied().collect();
+        let sparse: Vec<Vector2<f64>> = rel.iter().step_by(5).copied().collect();
         let coarse = best(&sparse, -max, max, 0.25f64.to_radians());
         let yaw = best(
-            &pts,
+            &rel,
             coarse - 0.3f64.to_radians(),
             coarse + 0.3f64.to_radians(),
             0.02f64.to_radians(),
