@@ -230,11 +230,8 @@ fn demo_runs_end_to_end_and_agrees_with_truth() {
     let length = demo["measurement"]["length_mm"].as_f64().unwrap();
     assert!(top.contains(&format!("length {length:.1} mm")));
     let calib = std::fs::read_to_string(out.join("calibration.svg")).unwrap();
-    for plane in [
-        "(ground)",
-        "(board over the x axis)",
-        "(board over the y axis)",
-    ] {
+    // The planes are named by the role the calibration gave them (render's legend).
+    for plane in [": the ground: ", "board 2 (over x_W)", "board 3 (over y_W)"] {
         assert!(
             calib.contains(plane),
             "calibration picture does not name {plane}"
